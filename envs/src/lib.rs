@@ -1,0 +1,1 @@
+//! Native environments for rocp-gpu (see issue: native environments).

@@ -1,0 +1,498 @@
+//! The CPU backend: the readable reference of every op, and a real executor.
+//!
+//! Generic over the element type: `CpuBackend<f32>` trains, `CpuBackend<f64>` is the reference
+//! that tests compare the GPU against and that finite-difference gradient checks run on.
+//! Loops are plain; matrix products go to `matrixmultiply` (faster than the `gemm` crate on the
+//! machines we measured, see BENCHMARKS.md).
+
+use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
+
+use super::{
+    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm,
+    GemmGeometry, Scalar, TensorView, Unary,
+};
+
+/// A view into host memory.
+#[derive(Clone, Debug)]
+pub struct CpuTensor<T> {
+    data: Arc<RwLock<Vec<T>>>,
+    offset: usize,
+    shape: Vec<usize>,
+}
+
+impl<T: Scalar> TensorView for CpuTensor<T> {
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn offset(&self) -> usize {
+        self.offset
+    }
+    fn reshape(&self, shape: &[usize]) -> Self {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            self.len(),
+            "reshape {:?} -> {shape:?}",
+            self.shape
+        );
+        CpuTensor {
+            data: self.data.clone(),
+            offset: self.offset,
+            shape: shape.to_vec(),
+        }
+    }
+    fn sub(&self, start: usize, shape: &[usize]) -> Self {
+        let n: usize = shape.iter().product();
+        assert!(
+            start + n <= self.len(),
+            "sub view [{start}, {}) outside {:?}",
+            start + n,
+            self.shape
+        );
+        CpuTensor {
+            data: self.data.clone(),
+            offset: self.offset + start,
+            shape: shape.to_vec(),
+        }
+    }
+    fn same_storage(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.data, &other.data)
+    }
+}
+
+impl<T: Scalar> CpuTensor<T> {
+    fn range(&self) -> std::ops::Range<usize> {
+        self.offset..self.offset + self.len()
+    }
+    fn r(&self) -> RwLockReadGuard<'_, Vec<T>> {
+        self.data
+            .try_read()
+            .expect("tensor is being written by the same op (aliasing)")
+    }
+    fn w(&self) -> RwLockWriteGuard<'_, Vec<T>> {
+        self.data
+            .try_write()
+            .expect("tensor is being read by the same op (aliasing)")
+    }
+}
+
+/// Panics with a clear message when an op's output aliases one of its inputs.
+fn no_alias<T: Scalar>(op: &str, out: &CpuTensor<T>, inputs: &[&CpuTensor<T>]) {
+    for i in inputs {
+        assert!(
+            !out.same_storage(i),
+            "{op}: the output shares storage with an input"
+        );
+    }
+}
+
+#[derive(Default)]
+pub struct CpuBackend<T: Scalar = f32> {
+    _t: std::marker::PhantomData<T>,
+}
+
+impl<T: Scalar> CpuBackend<T> {
+    pub fn new() -> Self {
+        CpuBackend {
+            _t: std::marker::PhantomData,
+        }
+    }
+}
+
+fn act<T: Scalar>(a: Act, x: T) -> T {
+    match a {
+        Act::Identity => x,
+        Act::Relu => x.relu(),
+        Act::Tanh => x.tanh(),
+    }
+}
+
+impl<T: Scalar> Backend for CpuBackend<T> {
+    type Elem = T;
+    type Tensor = CpuTensor<T>;
+
+    fn describe(&self) -> String {
+        format!(
+            "cpu ({}, {} threads for matrix products)",
+            T::NAME,
+            gemm_threads()
+        )
+    }
+
+    fn zeros(&self, shape: &[usize]) -> CpuTensor<T> {
+        let n = shape.iter().product();
+        CpuTensor {
+            data: Arc::new(RwLock::new(vec![T::ZERO; n])),
+            offset: 0,
+            shape: shape.to_vec(),
+        }
+    }
+
+    fn from_host(&self, data: &[T], shape: &[usize]) -> CpuTensor<T> {
+        assert_eq!(
+            data.len(),
+            shape.iter().product::<usize>(),
+            "from_host: {} values for shape {shape:?}",
+            data.len()
+        );
+        CpuTensor {
+            data: Arc::new(RwLock::new(data.to_vec())),
+            offset: 0,
+            shape: shape.to_vec(),
+        }
+    }
+
+    fn write(&self, t: &CpuTensor<T>, data: &[T]) {
+        assert_eq!(
+            data.len(),
+            t.len(),
+            "write: {} values into {:?}",
+            data.len(),
+            t.shape
+        );
+        let r = t.range();
+        t.w()[r].copy_from_slice(data);
+    }
+
+    fn read(&self, t: &CpuTensor<T>) -> Vec<T> {
+        t.r()[t.range()].to_vec()
+    }
+
+    fn flush(&self) {}
+
+    fn fill(&self, t: &CpuTensor<T>, value: f32) {
+        let r = t.range();
+        t.w()[r].fill(T::from_f64(value as f64));
+    }
+
+    fn copy(&self, src: &CpuTensor<T>, dst: &CpuTensor<T>) {
+        assert_eq!(
+            src.len(),
+            dst.len(),
+            "copy: {:?} -> {:?}",
+            src.shape,
+            dst.shape
+        );
+        no_alias("copy", dst, &[src]);
+        let s = src.r();
+        dst.w()[dst.range()].copy_from_slice(&s[src.range()]);
+    }
+
+    fn gemm(
+        &self,
+        a: &CpuTensor<T>,
+        b: &CpuTensor<T>,
+        bias: Option<&CpuTensor<T>>,
+        out: &CpuTensor<T>,
+        g: Gemm,
+    ) {
+        let geo = GemmGeometry::new(&a.shape, &b.shape, bias.map(|t| t.shape()), &out.shape, &g);
+        no_alias("gemm", out, &[a, b]);
+        if let Some(bias) = bias {
+            no_alias("gemm", out, &[bias]);
+        }
+        let (ad, bd) = (a.r(), b.r());
+        let mut od = out.w();
+        let beta = if g.accumulate { T::ONE } else { T::ZERO };
+        let (m, n, k) = (geo.m, geo.n, geo.k);
+        for md in 0..geo.modules {
+            let ao = a.offset + md * geo.a_strides[2];
+            let bo = b.offset + md * geo.b_strides[2];
+            let oo = out.offset + md * m * n;
+            let c = &mut od[oo..oo + m * n];
+            if k == 0 {
+                if !g.accumulate {
+                    c.fill(T::ZERO);
+                }
+            } else {
+                // SAFETY: the geometry check bounds every index by the tensors' shapes, and the
+                // output slice is borrowed mutably and disjoint from the inputs (no_alias).
+                unsafe {
+                    T::gemm_raw(
+                        m,
+                        k,
+                        n,
+                        T::ONE,
+                        ad[ao..].as_ptr(),
+                        geo.a_strides[0] as isize,
+                        geo.a_strides[1] as isize,
+                        bd[bo..].as_ptr(),
+                        geo.b_strides[0] as isize,
+                        geo.b_strides[1] as isize,
+                        beta,
+                        c.as_mut_ptr(),
+                        n as isize,
+                        1,
+                    );
+                }
+            }
+            if let Some(bias) = bias {
+                let bb = bias.r();
+                let bo = bias.offset + md * geo.bias_module_stride;
+                let brow = &bb[bo..bo + n];
+                for row in c.chunks_exact_mut(n) {
+                    for (y, &b) in row.iter_mut().zip(brow) {
+                        *y = act(g.act, *y + b);
+                    }
+                }
+            } else if g.act != Act::Identity {
+                for y in c.iter_mut() {
+                    *y = act(g.act, *y);
+                }
+            }
+        }
+    }
+
+    fn unary(&self, op: Unary, x: &CpuTensor<T>, out: &CpuTensor<T>) {
+        assert_eq!(
+            x.len(),
+            out.len(),
+            "unary {op:?}: {:?} -> {:?}",
+            x.shape,
+            out.shape
+        );
+        no_alias("unary", out, &[x]);
+        let xd = x.r();
+        let mut od = out.w();
+        let (xs, os) = (&xd[x.range()], &mut od[out.range()]);
+        match op {
+            Unary::Relu => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.relu()),
+            Unary::Tanh => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.tanh()),
+            Unary::Sigmoid => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.sigmoid()),
+            Unary::Scale(s) => {
+                let s = T::from_f64(s as f64);
+                os.iter_mut().zip(xs).for_each(|(o, &v)| *o = s * v)
+            }
+        }
+    }
+
+    fn binary(&self, op: Binary, a: &CpuTensor<T>, b: &CpuTensor<T>, out: &CpuTensor<T>) {
+        assert!(
+            a.len() == out.len() && b.len() == out.len(),
+            "binary {op:?}: {:?}, {:?} -> {:?}",
+            a.shape,
+            b.shape,
+            out.shape
+        );
+        no_alias("binary", out, &[a, b]);
+        let (ad, bd) = (a.r(), b.r());
+        let mut od = out.w();
+        let (xs, ys, os) = (&ad[a.range()], &bd[b.range()], &mut od[out.range()]);
+        let f: fn(T, T) -> T = match op {
+            Binary::Add => |a, b| a + b,
+            Binary::Sub => |a, b| a - b,
+            Binary::Mul => |a, b| a * b,
+            // NaN must not vanish: a NaN y passes through, and `dy · 0` keeps a NaN dy visible.
+            Binary::ReluGrad => |dy, y| {
+                if y > T::ZERO {
+                    dy
+                } else if y.is_nan() {
+                    y
+                } else {
+                    dy * T::ZERO
+                }
+            },
+            Binary::TanhGrad => |dy, y| dy * (T::ONE - y * y),
+            Binary::SigmoidGrad => |dy, y| dy * y * (T::ONE - y),
+        };
+        for ((o, &x), &y) in os.iter_mut().zip(xs).zip(ys) {
+            *o = f(x, y);
+        }
+    }
+
+    fn sum_rows(
+        &self,
+        x: &CpuTensor<T>,
+        mask: Option<&CpuTensor<T>>,
+        out: &CpuTensor<T>,
+        mean: bool,
+        accumulate: bool,
+    ) {
+        let (m, n, c) = sum_rows_geometry(&x.shape, mask.map(|t| t.shape()), &out.shape);
+        no_alias("sum_rows", out, &[x]);
+        let xd = x.r();
+        let maskv: Option<Vec<T>> = mask.map(|t| {
+            no_alias("sum_rows", out, &[t]);
+            t.r()[t.range()].to_vec()
+        });
+        let denom = match (&maskv, mean) {
+            (_, false) => T::ONE,
+            (Some(mv), true) => mv.iter().fold(T::ZERO, |s, &v| s + v),
+            (None, true) => T::from_f64(n as f64),
+        };
+        let mut od = out.w();
+        // Accumulated in f64 (masked means over B·T rows feed the losses).
+        let denom = denom.to_f64();
+        for md in 0..m {
+            let mut acc = vec![0.0f64; c];
+            for r in 0..n {
+                let row = &xd[x.offset + (md * n + r) * c..][..c];
+                match &maskv {
+                    Some(mv) => {
+                        let w = mv[r].to_f64();
+                        acc.iter_mut()
+                            .zip(row)
+                            .for_each(|(s, &v)| *s += w * v.to_f64())
+                    }
+                    None => acc.iter_mut().zip(row).for_each(|(s, &v)| *s += v.to_f64()),
+                }
+            }
+            let o = &mut od[out.offset + md * c..][..c];
+            for (oo, s) in o.iter_mut().zip(acc) {
+                let v = T::from_f64(s / denom);
+                *oo = if accumulate { *oo + v } else { v };
+            }
+        }
+    }
+
+    fn copy_cols(
+        &self,
+        src: &CpuTensor<T>,
+        src_col: usize,
+        dst: &CpuTensor<T>,
+        dst_col: usize,
+        ncols: usize,
+    ) {
+        let (rows, sc, dc) = copy_cols_geometry(&src.shape, src_col, &dst.shape, dst_col, ncols);
+        no_alias("copy_cols", dst, &[src]);
+        let s = src.r();
+        let mut d = dst.w();
+        for r in 0..rows {
+            let si = src.offset + r * sc + src_col;
+            let di = dst.offset + r * dc + dst_col;
+            d[di..di + ncols].copy_from_slice(&s[si..si + ncols]);
+        }
+    }
+
+    fn gather_rows(&self, src: &CpuTensor<T>, idx: &[u32], out: &CpuTensor<T>) {
+        let c = *src.shape.last().unwrap();
+        let rows = src.len() / c;
+        assert_eq!(
+            out.len(),
+            idx.len() * c,
+            "gather_rows: out {:?} for {} indices of width {c}",
+            out.shape,
+            idx.len()
+        );
+        no_alias("gather_rows", out, &[src]);
+        let s = src.r();
+        let mut d = out.w();
+        for (i, &j) in idx.iter().enumerate() {
+            assert!(
+                (j as usize) < rows,
+                "gather_rows: index {j} out of {rows} rows"
+            );
+            let si = src.offset + j as usize * c;
+            let di = out.offset + i * c;
+            d[di..di + c].copy_from_slice(&s[si..si + c]);
+        }
+    }
+
+    fn adam(
+        &self,
+        params: &CpuTensor<T>,
+        grads: &CpuTensor<T>,
+        m: &CpuTensor<T>,
+        v: &CpuTensor<T>,
+        st: AdamStep,
+    ) {
+        let n = params.len();
+        assert!(
+            grads.len() == n && m.len() == n && v.len() == n,
+            "adam: lengths differ"
+        );
+        no_alias("adam", params, &[grads, m, v]);
+        no_alias("adam", m, &[grads, v]);
+        no_alias("adam", v, &[grads]);
+        let (c1, c2) = st.corrections();
+        let f = |x: f64| T::from_f64(x);
+        let (b1, b2, eps) = (f(st.beta1 as f64), f(st.beta2 as f64), f(st.eps as f64));
+        // PyTorch: p -= lr / c1 · m / (sqrt(v) / sqrt(c2) + eps)
+        let step = f(st.lr as f64 / c1);
+        let inv_sqrt_c2 = f(1.0 / c2.sqrt());
+        let g = grads.r();
+        let (mut pd, mut md, mut vd) = (params.w(), m.w(), v.w());
+        for i in 0..n {
+            let gi = g[grads.offset + i];
+            let mi = &mut md[m.offset + i];
+            *mi = b1 * *mi + (T::ONE - b1) * gi;
+            let vi = &mut vd[v.offset + i];
+            *vi = b2 * *vi + (T::ONE - b2) * gi * gi;
+            let denom = vi.sqrt() * inv_sqrt_c2 + eps;
+            let p = &mut pd[params.offset + i];
+            *p = *p - step * *mi / denom;
+        }
+    }
+
+    fn polyak(&self, target: &CpuTensor<T>, source: &CpuTensor<T>, rho: f32) {
+        assert_eq!(target.len(), source.len(), "polyak: lengths differ");
+        no_alias("polyak", target, &[source]);
+        let rho = T::from_f64(rho as f64);
+        let s = source.r();
+        let mut t = target.w();
+        let (ts, ss) = (target.range(), &s[source.range()]);
+        for (x, &y) in t[ts].iter_mut().zip(ss) {
+            *x = rho * *x + (T::ONE - rho) * y;
+        }
+    }
+
+    fn sum_squares(&self, x: &CpuTensor<T>, out: &CpuTensor<T>) {
+        assert_eq!(out.len(), 1, "sum_squares: out must have one element");
+        no_alias("sum_squares", out, &[x]);
+        // Accumulated in f64: the f32 executor should not lose digits on long parameter vectors.
+        let s = x.r()[x.range()]
+            .iter()
+            .fold(0.0f64, |s, &v| s + v.to_f64() * v.to_f64());
+        out.w()[out.offset] = T::from_f64(s);
+    }
+
+    fn clip_by_norm(&self, g: &CpuTensor<T>, sumsq: &CpuTensor<T>, max_norm: f32) {
+        no_alias("clip_by_norm", g, &[sumsq]);
+        let norm = sumsq.r()[sumsq.offset].sqrt();
+        let maxn = T::from_f64(max_norm as f64);
+        // NaN norm gives a NaN scale, so a diverged gradient stays visible.
+        let scale = if norm > maxn || norm.is_nan() {
+            maxn / norm
+        } else {
+            T::ONE
+        };
+        let r = g.range();
+        g.w()[r].iter_mut().for_each(|x| *x = *x * scale);
+    }
+
+    fn randn(&self, out: &CpuTensor<T>, key: u64, counter: u64) {
+        let r = out.range();
+        let mut d = out.w();
+        let o = &mut d[r];
+        let mut i = 0usize;
+        while i < o.len() {
+            let idx = counter + i as u64;
+            let (block, lane) = (idx / 4, (idx % 4) as usize);
+            // f32 backends use the f32 formula so they match the GPU bit for bit in the words
+            // and to rounding in the transcendental functions.
+            let vals: [f64; 4] = if std::mem::size_of::<T>() == 4 {
+                philox::normal_block_f32(key, block).map(|v| v as f64)
+            } else {
+                philox::normal_block_f64(key, block)
+            };
+            for &v in &vals[lane..] {
+                if i >= o.len() {
+                    break;
+                }
+                o[i] = T::from_f64(v);
+                i += 1;
+            }
+        }
+    }
+}
+
+/// Threads `matrixmultiply` uses (its `MATMUL_NUM_THREADS`, else the physical core count).
+pub fn gemm_threads() -> usize {
+    std::env::var("MATMUL_NUM_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        })
+}

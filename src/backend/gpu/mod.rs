@@ -1,0 +1,685 @@
+//! The wgpu backend: every op is a WGSL compute kernel (`shaders/*.wgsl`, one file per family).
+//!
+//! How work flows:
+//! - ops *record* a dispatch (pipeline, cached bind group, immediate parameters) into a pending
+//!   list; nothing reaches the GPU until a result is needed (`read`), new data is uploaded into
+//!   a buffer (`write`) or `flush` is called. Then the whole list becomes one command encoder,
+//!   one compute pass, one submission;
+//! - pipelines are compiled once per (kernel, override constants) and cached; bind groups are
+//!   cached per buffer set, so a training loop that reuses its tensors creates none after the
+//!   first update;
+//! - kernel parameters are push constants ("immediates" in wgpu 30): no uniform buffer churn.
+//!
+//! Kernel variants: lavapipe (a CPU) is fastest with register-blocked kernels that use no
+//! workgroup memory, while real GPUs want tiled workgroup-memory kernels
+//! (`../shared/docs/wgpu-lavapipe-notes.md`). [`KernelVariant`] picks per adapter; the
+//! environment variable `ROCP_GEMM_KERNEL=reg|tiled` overrides it (tests run both).
+
+mod elementwise;
+mod gemm;
+mod indexing;
+mod optim;
+mod random;
+mod reduce;
+
+use std::cell::{Cell, RefCell};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use anyhow::{anyhow, bail, Result};
+
+use super::device::describe_adapter;
+use super::{AdamStep, Backend, Binary, Gemm, TensorView, Unary};
+
+pub use gemm::GemmVariant;
+
+/// All WGSL sources, by file name, for validation tests and the pipeline cache.
+pub const SHADERS: &[(&str, &str)] = &[
+    ("gemm.wgsl", include_str!("../../../shaders/gemm.wgsl")),
+    (
+        "elementwise.wgsl",
+        include_str!("../../../shaders/elementwise.wgsl"),
+    ),
+    (
+        "indexing.wgsl",
+        include_str!("../../../shaders/indexing.wgsl"),
+    ),
+    ("reduce.wgsl", include_str!("../../../shaders/reduce.wgsl")),
+    ("optim.wgsl", include_str!("../../../shaders/optim.wgsl")),
+    ("random.wgsl", include_str!("../../../shaders/random.wgsl")),
+];
+
+/// Largest parameter block a kernel takes (bytes of push constants).
+const MAX_IMMEDIATES: u32 = 128;
+
+/// One storage buffer on the device.
+#[derive(Debug)]
+pub struct GpuBuf {
+    buffer: wgpu::Buffer,
+    id: u64,
+}
+
+/// A view into a device buffer.
+#[derive(Clone, Debug)]
+pub struct GpuTensor {
+    buf: Arc<GpuBuf>,
+    offset: usize,
+    shape: Vec<usize>,
+}
+
+impl TensorView for GpuTensor {
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn offset(&self) -> usize {
+        self.offset
+    }
+    fn reshape(&self, shape: &[usize]) -> Self {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            self.len(),
+            "reshape {:?} -> {shape:?}",
+            self.shape
+        );
+        GpuTensor {
+            buf: self.buf.clone(),
+            offset: self.offset,
+            shape: shape.to_vec(),
+        }
+    }
+    fn sub(&self, start: usize, shape: &[usize]) -> Self {
+        let n: usize = shape.iter().product();
+        assert!(
+            start + n <= self.len(),
+            "sub view [{start}, {}) outside {:?}",
+            start + n,
+            self.shape
+        );
+        GpuTensor {
+            buf: self.buf.clone(),
+            offset: self.offset + start,
+            shape: shape.to_vec(),
+        }
+    }
+    fn same_storage(&self, other: &Self) -> bool {
+        self.buf.id == other.buf.id
+    }
+}
+
+impl GpuTensor {
+    fn off(&self) -> u32 {
+        self.offset as u32
+    }
+}
+
+fn no_alias(op: &str, out: &GpuTensor, inputs: &[&GpuTensor]) {
+    for i in inputs {
+        assert!(
+            !out.same_storage(i),
+            "{op}: the output shares storage with an input"
+        );
+    }
+}
+
+/// A kernel: an entry point of a shader file, its binding pattern and override constants.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct KernelKey {
+    file: &'static str,
+    entry: &'static str,
+    /// Bindings 0..reads are read-only storage, reads..reads+writes are read-write.
+    reads: u8,
+    writes: u8,
+    constants: Vec<(&'static str, u32)>,
+}
+
+struct Kernel {
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+    id: u64,
+}
+
+enum Cmd {
+    Dispatch {
+        pipeline: wgpu::ComputePipeline,
+        bind_group: wgpu::BindGroup,
+        imm: Vec<u8>,
+        groups: [u32; 3],
+    },
+    Copy {
+        src: Arc<GpuBuf>,
+        src_off: u64,
+        dst: Arc<GpuBuf>,
+        dst_off: u64,
+        bytes: u64,
+    },
+}
+
+pub struct GpuBackend {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    limits: wgpu::Limits,
+    gemm_variant: GemmVariant,
+    kernels: RefCell<HashMap<KernelKey, Arc<Kernel>>>,
+    bind_groups: RefCell<HashMap<(u64, Vec<u64>), wgpu::BindGroup>>,
+    pending: RefCell<Vec<Cmd>>,
+    next_id: Cell<u64>,
+    dispatches: Cell<u64>,
+    submits: Cell<u64>,
+    /// Bound where a kernel's layout has a slot the op does not use.
+    dummy: GpuTensor,
+}
+
+impl GpuBackend {
+    /// Open a device on `adapter` with the adapter's own limits (the WebGPU defaults cap
+    /// workgroups at 256 invocations and 16 KiB of shared memory).
+    pub fn new(adapter: &wgpu::Adapter) -> Result<Self> {
+        let info = adapter.get_info();
+        let features = adapter.features();
+        if !features.contains(wgpu::Features::IMMEDIATES) {
+            bail!("adapter {} lacks push constants (wgpu feature IMMEDIATES), which rocp-gpu's kernels need", describe_adapter(&info));
+        }
+        let limits = adapter.limits();
+        if limits.max_immediate_size < MAX_IMMEDIATES {
+            bail!(
+                "adapter {} offers {} bytes of push constants, rocp-gpu's kernels need {MAX_IMMEDIATES}",
+                describe_adapter(&info),
+                limits.max_immediate_size
+            );
+        }
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("rocp-gpu"),
+            required_features: wgpu::Features::IMMEDIATES,
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| anyhow!("could not open {}: {e}", describe_adapter(&info)))?;
+        let gemm_variant =
+            GemmVariant::from_env()?.unwrap_or(if info.device_type == wgpu::DeviceType::Cpu {
+                GemmVariant::Reg
+            } else {
+                GemmVariant::Tiled
+            });
+        let dummy_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("dummy"),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        let dummy = GpuTensor {
+            buf: Arc::new(GpuBuf {
+                buffer: dummy_buf,
+                id: 0,
+            }),
+            offset: 0,
+            shape: vec![4],
+        };
+        Ok(GpuBackend {
+            dummy,
+            device,
+            queue,
+            info,
+            limits,
+            gemm_variant,
+            kernels: RefCell::new(HashMap::new()),
+            bind_groups: RefCell::new(HashMap::new()),
+            pending: RefCell::new(Vec::new()),
+            next_id: Cell::new(1),
+            dispatches: Cell::new(0),
+            submits: Cell::new(0),
+        })
+    }
+
+    pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
+        &self.info
+    }
+
+    pub fn gemm_variant(&self) -> GemmVariant {
+        self.gemm_variant
+    }
+
+    /// Use another GEMM kernel from now on (benchmarks and tests compare them).
+    pub fn set_gemm_variant(&mut self, v: GemmVariant) {
+        self.gemm_variant = v;
+    }
+
+    /// Dispatches recorded since creation (benchmarks report dispatches per unroll).
+    pub fn dispatch_count(&self) -> u64 {
+        self.dispatches.get()
+    }
+
+    pub fn submit_count(&self) -> u64 {
+        self.submits.get()
+    }
+
+    fn new_id(&self) -> u64 {
+        let id = self.next_id.get();
+        self.next_id.set(id + 1);
+        id
+    }
+
+    fn alloc(&self, len: usize) -> Arc<GpuBuf> {
+        // Round up so vec4 reads at the end stay inside the buffer, and never bind 0 bytes.
+        let bytes = (len.max(1).div_ceil(4) * 16) as u64;
+        assert!(
+            bytes <= self.limits.max_storage_buffer_binding_size as u64,
+            "tensor of {len} elements exceeds the adapter's storage binding limit of {} bytes",
+            self.limits.max_storage_buffer_binding_size
+        );
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: bytes,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Arc::new(GpuBuf {
+            buffer,
+            id: self.new_id(),
+        })
+    }
+
+    fn kernel_key(file: &'static str, entry: &'static str, reads: u8, writes: u8) -> KernelKey {
+        KernelKey {
+            file,
+            entry,
+            reads,
+            writes,
+            constants: Vec::new(),
+        }
+    }
+
+    fn kernel(&self, key: KernelKey) -> Arc<Kernel> {
+        if let Some(k) = self.kernels.borrow().get(&key) {
+            return k.clone();
+        }
+        let src = SHADERS
+            .iter()
+            .find(|(f, _)| *f == key.file)
+            .map(|(_, s)| *s)
+            .expect("known shader");
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(key.file),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            });
+        let entries: Vec<wgpu::BindGroupLayoutEntry> = (0..(key.reads + key.writes) as u32)
+            .map(|i| wgpu::BindGroupLayoutEntry {
+                binding: i,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage {
+                        read_only: i < key.reads as u32,
+                    },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            })
+            .collect();
+        let layout = self
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: None,
+                entries: &entries,
+            });
+        let pl = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: None,
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: MAX_IMMEDIATES,
+            });
+        let constants: Vec<(&str, f64)> =
+            key.constants.iter().map(|(n, v)| (*n, *v as f64)).collect();
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(key.entry),
+                layout: Some(&pl),
+                module: &module,
+                entry_point: Some(key.entry),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: &constants,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
+        let k = Arc::new(Kernel {
+            pipeline,
+            layout,
+            id: self.new_id(),
+        });
+        self.kernels.borrow_mut().insert(key, k.clone());
+        k
+    }
+
+    /// Record one dispatch of `key` over `groups` workgroups with `bufs` bound in order.
+    fn dispatch<P: bytemuck::Pod>(
+        &self,
+        key: KernelKey,
+        bufs: &[&GpuTensor],
+        params: &P,
+        groups: [u32; 3],
+    ) {
+        assert_eq!(
+            bufs.len(),
+            (key.reads + key.writes) as usize,
+            "binding count of {}",
+            key.entry
+        );
+        if groups.iter().any(|&g| g == 0) {
+            return;
+        }
+        let max = self.limits.max_compute_workgroups_per_dimension;
+        assert!(
+            groups.iter().all(|&g| g <= max),
+            "{}: grid {groups:?} exceeds {max} workgroups per dimension",
+            key.entry
+        );
+        let k = self.kernel(key);
+        let ids: Vec<u64> = bufs.iter().map(|t| t.buf.id).collect();
+        let cache_key = (k.id, ids);
+        let bind_group = {
+            let mut cache = self.bind_groups.borrow_mut();
+            if cache.len() > 8192 {
+                cache.clear(); // bounds memory held by bind groups of dropped temporaries
+            }
+            cache
+                .entry(cache_key)
+                .or_insert_with(|| {
+                    let entries: Vec<wgpu::BindGroupEntry> = bufs
+                        .iter()
+                        .enumerate()
+                        .map(|(i, t)| wgpu::BindGroupEntry {
+                            binding: i as u32,
+                            resource: t.buf.buffer.as_entire_binding(),
+                        })
+                        .collect();
+                    self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: None,
+                        layout: &k.layout,
+                        entries: &entries,
+                    })
+                })
+                .clone()
+        };
+        let mut imm = bytemuck::bytes_of(params).to_vec();
+        assert!(
+            imm.len() as u32 <= MAX_IMMEDIATES,
+            "kernel parameters exceed {MAX_IMMEDIATES} bytes"
+        );
+        imm.resize(imm.len().div_ceil(4) * 4, 0);
+        self.pending.borrow_mut().push(Cmd::Dispatch {
+            pipeline: k.pipeline.clone(),
+            bind_group,
+            imm,
+            groups,
+        });
+        self.dispatches.set(self.dispatches.get() + 1);
+    }
+
+    /// A 1-D launch over `n` items with `wg`-wide workgroups, folded into 2-D when it exceeds the
+    /// per-dimension limit (kernels compute `i = gid.x + gid.y · num_workgroups.x · wg`).
+    fn grid_1d(&self, n: usize, wg: u32) -> [u32; 3] {
+        let groups = n.div_ceil(wg as usize) as u32;
+        let max = self.limits.max_compute_workgroups_per_dimension.min(65535);
+        if groups <= max {
+            [groups, 1, 1]
+        } else {
+            [max, groups.div_ceil(max), 1]
+        }
+    }
+
+    fn submit_pending(&self, extra: Option<(&wgpu::Buffer, &wgpu::Buffer, u64, u64)>) {
+        let cmds = std::mem::take(&mut *self.pending.borrow_mut());
+        if cmds.is_empty() && extra.is_none() {
+            return;
+        }
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let mut i = 0;
+        while i < cmds.len() {
+            if let Cmd::Copy {
+                src,
+                src_off,
+                dst,
+                dst_off,
+                bytes,
+            } = &cmds[i]
+            {
+                enc.copy_buffer_to_buffer(&src.buffer, *src_off, &dst.buffer, *dst_off, *bytes);
+                i += 1;
+                continue;
+            }
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: None,
+                timestamp_writes: None,
+            });
+            while i < cmds.len() {
+                match &cmds[i] {
+                    Cmd::Dispatch {
+                        pipeline,
+                        bind_group,
+                        imm,
+                        groups,
+                    } => {
+                        pass.set_pipeline(pipeline);
+                        pass.set_bind_group(0, bind_group, &[]);
+                        pass.set_immediates(0, imm);
+                        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+                        i += 1;
+                    }
+                    Cmd::Copy { .. } => break,
+                }
+            }
+        }
+        if let Some((src, dst, off, bytes)) = extra {
+            enc.copy_buffer_to_buffer(src, off, dst, 0, bytes);
+        }
+        self.queue.submit(Some(enc.finish()));
+        self.submits.set(self.submits.get() + 1);
+    }
+
+    /// Wait until the device is idle (benchmarks time whole submissions with this).
+    pub fn sync(&self) {
+        self.submit_pending(None);
+        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+    }
+}
+
+impl Backend for GpuBackend {
+    type Elem = f32;
+    type Tensor = GpuTensor;
+
+    fn describe(&self) -> String {
+        format!(
+            "wgpu {} [gemm kernel: {:?}]",
+            describe_adapter(&self.info),
+            self.gemm_variant
+        )
+    }
+
+    fn zeros(&self, shape: &[usize]) -> GpuTensor {
+        let n: usize = shape.iter().product();
+        // New buffers are zero-initialised by wgpu.
+        GpuTensor {
+            buf: self.alloc(n),
+            offset: 0,
+            shape: shape.to_vec(),
+        }
+    }
+
+    fn from_host(&self, data: &[f32], shape: &[usize]) -> GpuTensor {
+        assert_eq!(
+            data.len(),
+            shape.iter().product::<usize>(),
+            "from_host: {} values for shape {shape:?}",
+            data.len()
+        );
+        let t = self.zeros(shape);
+        self.write(&t, data);
+        t
+    }
+
+    fn write(&self, t: &GpuTensor, data: &[f32]) {
+        assert_eq!(
+            data.len(),
+            t.len(),
+            "write: {} values into {:?}",
+            data.len(),
+            t.shape
+        );
+        if data.is_empty() {
+            return;
+        }
+        // queue.write_buffer lands before the *next* submission, so earlier recorded work that
+        // may read this buffer must be submitted first to keep program order.
+        self.submit_pending(None);
+        self.queue.write_buffer(
+            &t.buf.buffer,
+            (t.offset * 4) as u64,
+            bytemuck::cast_slice(data),
+        );
+    }
+
+    fn read(&self, t: &GpuTensor) -> Vec<f32> {
+        let bytes = (t.len() * 4) as u64;
+        if bytes == 0 {
+            return Vec::new();
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        self.submit_pending(Some((
+            &t.buf.buffer,
+            &staging,
+            (t.offset * 4) as u64,
+            bytes,
+        )));
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .expect("device poll failed (device lost?)");
+        rx.recv()
+            .expect("map callback")
+            .expect("mapping the readback buffer failed");
+        let out = {
+            let view = slice.get_mapped_range().expect("readback buffer is mapped");
+            bytemuck::cast_slice::<u8, f32>(&view).to_vec()
+        };
+        staging.unmap();
+        out
+    }
+
+    fn flush(&self) {
+        self.submit_pending(None);
+    }
+
+    fn fill(&self, t: &GpuTensor, value: f32) {
+        elementwise::fill(self, t, value);
+    }
+
+    fn copy(&self, src: &GpuTensor, dst: &GpuTensor) {
+        assert_eq!(
+            src.len(),
+            dst.len(),
+            "copy: {:?} -> {:?}",
+            src.shape,
+            dst.shape
+        );
+        no_alias("copy", dst, &[src]);
+        if src.is_empty() {
+            return;
+        }
+        self.pending.borrow_mut().push(Cmd::Copy {
+            src: src.buf.clone(),
+            src_off: (src.offset * 4) as u64,
+            dst: dst.buf.clone(),
+            dst_off: (dst.offset * 4) as u64,
+            bytes: (src.len() * 4) as u64,
+        });
+    }
+
+    fn gemm(
+        &self,
+        a: &GpuTensor,
+        b: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        out: &GpuTensor,
+        g: Gemm,
+    ) {
+        gemm::gemm(self, a, b, bias, out, g);
+    }
+
+    fn unary(&self, op: Unary, x: &GpuTensor, out: &GpuTensor) {
+        elementwise::unary(self, op, x, out);
+    }
+
+    fn binary(&self, op: Binary, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor) {
+        elementwise::binary(self, op, a, b, out);
+    }
+
+    fn sum_rows(
+        &self,
+        x: &GpuTensor,
+        mask: Option<&GpuTensor>,
+        out: &GpuTensor,
+        mean: bool,
+        accumulate: bool,
+    ) {
+        reduce::sum_rows(self, x, mask, out, mean, accumulate);
+    }
+
+    fn copy_cols(
+        &self,
+        src: &GpuTensor,
+        src_col: usize,
+        dst: &GpuTensor,
+        dst_col: usize,
+        ncols: usize,
+    ) {
+        indexing::copy_cols(self, src, src_col, dst, dst_col, ncols);
+    }
+
+    fn gather_rows(&self, src: &GpuTensor, idx: &[u32], out: &GpuTensor) {
+        indexing::gather_rows(self, src, idx, out);
+    }
+
+    fn adam(
+        &self,
+        params: &GpuTensor,
+        grads: &GpuTensor,
+        m: &GpuTensor,
+        v: &GpuTensor,
+        step: AdamStep,
+    ) {
+        optim::adam(self, params, grads, m, v, step);
+    }
+
+    fn polyak(&self, target: &GpuTensor, source: &GpuTensor, rho: f32) {
+        optim::polyak(self, target, source, rho);
+    }
+
+    fn sum_squares(&self, x: &GpuTensor, out: &GpuTensor) {
+        reduce::sum_squares(self, x, out);
+    }
+
+    fn clip_by_norm(&self, g: &GpuTensor, sumsq: &GpuTensor, max_norm: f32) {
+        optim::clip_by_norm(self, g, sumsq, max_norm);
+    }
+
+    fn randn(&self, out: &GpuTensor, key: u64, counter: u64) {
+        random::randn(self, out, key, counter);
+    }
+}

@@ -1,0 +1,424 @@
+//! The op interface every algorithm talks to, and its two executors.
+//!
+//! Tensors live on the backend (host memory for [`cpu::CpuBackend`], GPU buffers for
+//! [`gpu::GpuBackend`]). Ops *enqueue* work and return immediately; only [`Backend::read`]
+//! brings values back to the host (and, on the GPU, submits what was recorded).
+//!
+//! A tensor is a cheap handle: a view (`offset`, `shape`) into a storage buffer. Views let a
+//! whole parameter set live in one flat buffer so Adam, polyak averaging and gradient norms
+//! are one dispatch each, while layers see their weights as ordinary matrices.
+//!
+//! Rules shared by both backends (checked on both, so a bug shows up on the CPU first):
+//! - an op's output must not share storage with any of its inputs, except for the ops that are
+//!   documented as in-place (`adam`, `polyak`, `clip_by_norm`, `gemm` with `accumulate`);
+//! - shapes must agree exactly; there is no implicit broadcasting except the module dimension of
+//!   [`Backend::gemm`] and the per-row mask of [`Backend::sum_rows`].
+
+pub mod cpu;
+pub mod device;
+pub mod gpu;
+pub mod philox;
+pub mod scalar;
+
+pub use device::{DeviceChoice, DeviceKind};
+pub use scalar::Scalar;
+
+/// Activation fused into the epilogue of a GEMM (applied after the bias).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    Identity,
+    Relu,
+    Tanh,
+}
+
+impl Act {
+    pub(crate) fn code(self) -> u32 {
+        match self {
+            Act::Identity => 0,
+            Act::Relu => 1,
+            Act::Tanh => 2,
+        }
+    }
+}
+
+/// Options of one (module-batched) matrix product `out[m] = act(op(a[m]) · op(b[m]) + bias[m])`.
+///
+/// Shapes: `a` is `[Ma, rows, k]` (`[Ma, k, rows]` when `trans_a`), `b` is `[Mb, k, n]`
+/// (`[Mb, n, k]` when `trans_b`), `bias` is `[Mbias, n]`, `out` is `[M, rows, n]`. Each of
+/// `Ma`, `Mb`, `Mbias` is either `M` (one matrix per module) or 1 (shared by all modules), and a
+/// 2-D tensor counts as one module. PyTorch's `nn.Linear` (`y = x·Wᵀ + b`, `W: [out, in]`) is
+/// `trans_b = true`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Gemm {
+    pub trans_a: bool,
+    pub trans_b: bool,
+    pub act: Act,
+    /// `out += op(a)·op(b)` instead of `out = ...` (gradient accumulation; needs `Act::Identity`
+    /// and no bias).
+    pub accumulate: bool,
+}
+
+impl Default for Gemm {
+    fn default() -> Self {
+        Gemm {
+            trans_a: false,
+            trans_b: false,
+            act: Act::Identity,
+            accumulate: false,
+        }
+    }
+}
+
+impl Gemm {
+    pub fn nn() -> Self {
+        Self::default()
+    }
+    pub fn nt() -> Self {
+        Gemm {
+            trans_b: true,
+            ..Self::default()
+        }
+    }
+    pub fn tn() -> Self {
+        Gemm {
+            trans_a: true,
+            ..Self::default()
+        }
+    }
+    pub fn act(mut self, act: Act) -> Self {
+        self.act = act;
+        self
+    }
+    pub fn accumulate(mut self) -> Self {
+        self.accumulate = true;
+        self
+    }
+}
+
+/// Elementwise ops of one input.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Unary {
+    Relu,
+    Tanh,
+    Sigmoid,
+    /// `alpha · x`
+    Scale(f32),
+}
+
+/// Elementwise ops of two inputs. The `*Grad` ops are the backward passes of the activations,
+/// written in terms of the forward *output* `y` (what layers keep): `a = dy`, `b = y`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Binary {
+    Add,
+    Sub,
+    Mul,
+    /// `dy · [y > 0]`
+    ReluGrad,
+    /// `dy · (1 − y²)`
+    TanhGrad,
+    /// `dy · y · (1 − y)`
+    SigmoidGrad,
+}
+
+/// Hyper-parameters of one bias-corrected Adam step (PyTorch's `torch.optim.Adam`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamStep {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    /// 1-based step count after this update (used for bias correction).
+    pub step: u32,
+}
+
+impl AdamStep {
+    pub fn new(lr: f32, step: u32) -> Self {
+        AdamStep {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            step,
+        }
+    }
+    /// The two bias-correction factors, computed once on the host in f64 so both backends use
+    /// the same values.
+    pub fn corrections(&self) -> (f64, f64) {
+        let t = self.step.max(1) as i32;
+        (
+            1.0 - (self.beta1 as f64).powi(t),
+            1.0 - (self.beta2 as f64).powi(t),
+        )
+    }
+}
+
+/// What every tensor handle can tell about itself.
+pub trait TensorView: Clone {
+    fn shape(&self) -> &[usize];
+    /// Element offset of this view inside its storage.
+    fn offset(&self) -> usize;
+    fn len(&self) -> usize {
+        self.shape().iter().product()
+    }
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Same elements, another shape (the element count must match).
+    fn reshape(&self, shape: &[usize]) -> Self;
+    /// A contiguous sub-range `[start, start + numel(shape))` of this view, with `shape`.
+    fn sub(&self, start: usize, shape: &[usize]) -> Self;
+    /// Whether two views share one storage buffer.
+    fn same_storage(&self, other: &Self) -> bool;
+}
+
+/// The backend interface: device-resident tensors and the ops later layers need.
+///
+/// All ops are asynchronous on the GPU (recorded into one command encoder); [`Backend::read`]
+/// is the only synchronisation point besides [`Backend::flush`].
+pub trait Backend {
+    /// Host element type: `f32` on the GPU; `f32` or `f64` on the CPU.
+    type Elem: Scalar;
+    type Tensor: TensorView;
+
+    /// Human-readable description of the executor (printed at start).
+    fn describe(&self) -> String;
+
+    /// A new zero-filled tensor.
+    fn zeros(&self, shape: &[usize]) -> Self::Tensor;
+    /// A new tensor holding `data` (row-major).
+    fn from_host(&self, data: &[Self::Elem], shape: &[usize]) -> Self::Tensor;
+    /// Overwrite the contents of `t` with `data` (in submission order with the enqueued ops).
+    fn write(&self, t: &Self::Tensor, data: &[Self::Elem]);
+    /// Read `t` back to the host; waits for every op enqueued so far.
+    fn read(&self, t: &Self::Tensor) -> Vec<Self::Elem>;
+    /// Submit recorded work without waiting (no-op on the CPU).
+    fn flush(&self);
+
+    /// `t[i] = value`
+    fn fill(&self, t: &Self::Tensor, value: f32);
+    /// `dst = src` (same element count)
+    fn copy(&self, src: &Self::Tensor, dst: &Self::Tensor);
+
+    /// Module-batched matrix product with optional transposes, bias and fused activation.
+    fn gemm(
+        &self,
+        a: &Self::Tensor,
+        b: &Self::Tensor,
+        bias: Option<&Self::Tensor>,
+        out: &Self::Tensor,
+        g: Gemm,
+    );
+
+    fn unary(&self, op: Unary, x: &Self::Tensor, out: &Self::Tensor);
+    fn binary(&self, op: Binary, a: &Self::Tensor, b: &Self::Tensor, out: &Self::Tensor);
+
+    /// Column sums over rows: `x` is `[M, N, C]` (or `[N, C]`), `out` is `[M, C]`,
+    /// `out[m, c] (+)= Σ_n mask[n] · x[m, n, c]`, divided by `Σ_n mask[n]` (or `N` without a mask)
+    /// when `mean`. `mask` is `[N]`, shared by the modules. `accumulate` adds to `out`.
+    fn sum_rows(
+        &self,
+        x: &Self::Tensor,
+        mask: Option<&Self::Tensor>,
+        out: &Self::Tensor,
+        mean: bool,
+        accumulate: bool,
+    );
+
+    /// Copy `ncols` columns: `dst[r, dst_col + j] = src[r, src_col + j]` for every row `r`
+    /// (the last dimension is the column; all leading dimensions are rows and must agree).
+    /// Concatenation and slicing along features are both made of this.
+    fn copy_cols(
+        &self,
+        src: &Self::Tensor,
+        src_col: usize,
+        dst: &Self::Tensor,
+        dst_col: usize,
+        ncols: usize,
+    );
+
+    /// `out[i, :] = src[idx[i], :]` over the last dimension (`src` `[R, C]`, `out` `[len(idx), C]`).
+    fn gather_rows(&self, src: &Self::Tensor, idx: &[u32], out: &Self::Tensor);
+
+    /// One bias-corrected Adam step, in place over `params`, `m`, `v` (flat, same length as
+    /// `grads`).
+    fn adam(
+        &self,
+        params: &Self::Tensor,
+        grads: &Self::Tensor,
+        m: &Self::Tensor,
+        v: &Self::Tensor,
+        step: AdamStep,
+    );
+
+    /// `target = rho · target + (1 − rho) · source`, in place.
+    fn polyak(&self, target: &Self::Tensor, source: &Self::Tensor, rho: f32);
+
+    /// `out[0] = Σ x²` (for gradient norms; `out` has one element).
+    fn sum_squares(&self, x: &Self::Tensor, out: &Self::Tensor);
+
+    /// In place: `g *= min(1, max_norm / sqrt(sumsq[0]))` (gradient-norm clipping that stays on
+    /// the device).
+    fn clip_by_norm(&self, g: &Self::Tensor, sumsq: &Self::Tensor, max_norm: f32);
+
+    /// Standard normal noise from the counter-based Philox4x32-10 generator: element `i` of
+    /// `out` is normal number `counter + i` of stream `key` (see [`philox`]). The same key and
+    /// counter give the same numbers on every backend (to float rounding of `ln`/`cos`/`sin`).
+    fn randn(&self, out: &Self::Tensor, key: u64, counter: u64);
+}
+
+/// Number of modules and the matrix shape `(rows, cols)` of a tensor: a 2-D tensor is one
+/// module, a 3-D tensor's first dimension is the module count.
+pub fn module_shape(shape: &[usize]) -> (usize, usize, usize) {
+    match shape.len() {
+        1 => (1, 1, shape[0]),
+        2 => (1, shape[0], shape[1]),
+        3 => (shape[0], shape[1], shape[2]),
+        _ => panic!("expected a 1-, 2- or 3-D tensor, got shape {shape:?}"),
+    }
+}
+
+/// Resolved geometry of a GEMM call, shared by both backends so shape errors read the same.
+#[derive(Clone, Copy, Debug)]
+pub struct GemmGeometry {
+    pub modules: usize,
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    /// Element strides of `a` viewed as `op(a)`: row, column, module (0 = shared).
+    pub a_strides: [usize; 3],
+    pub b_strides: [usize; 3],
+    pub bias_module_stride: usize,
+}
+
+impl GemmGeometry {
+    pub fn new(
+        a: &[usize],
+        b: &[usize],
+        bias: Option<&[usize]>,
+        out: &[usize],
+        g: &Gemm,
+    ) -> GemmGeometry {
+        let (ma, ar, ac) = module_shape(a);
+        let (mb, br, bc) = module_shape(b);
+        let (mo, m, n) = module_shape(out);
+        let (am, ak) = if g.trans_a { (ac, ar) } else { (ar, ac) };
+        let (bk, bn) = if g.trans_b { (bc, br) } else { (br, bc) };
+        assert!(
+            am == m && bn == n && ak == bk,
+            "gemm: op(a) is {am}x{ak}, op(b) is {bk}x{bn}, out is {m}x{n} (a {a:?}, b {b:?}, out {out:?}, {g:?})"
+        );
+        assert!(
+            (ma == mo || ma == 1) && (mb == mo || mb == 1),
+            "gemm: module counts a={ma}, b={mb} must be 1 or out's {mo}"
+        );
+        assert!(
+            !(g.accumulate && (g.act != Act::Identity || bias.is_some())),
+            "gemm: accumulate needs Act::Identity and no bias"
+        );
+        // op(a)[i, kk] = a[i, kk] or a[kk, i]
+        let a_strides = if g.trans_a {
+            [1, ac, ar * ac]
+        } else {
+            [ac, 1, ar * ac]
+        };
+        let b_strides = if g.trans_b {
+            [1, bc, br * bc]
+        } else {
+            [bc, 1, br * bc]
+        };
+        let a_strides = [
+            a_strides[0],
+            a_strides[1],
+            if ma == 1 { 0 } else { a_strides[2] },
+        ];
+        let b_strides = [
+            b_strides[0],
+            b_strides[1],
+            if mb == 1 { 0 } else { b_strides[2] },
+        ];
+        let bias_module_stride = match bias {
+            None => 0,
+            Some(s) => {
+                let (mbias, r, c) = module_shape(s);
+                let (mbias, c) = if s.len() == 1 {
+                    (1, c)
+                } else if s.len() == 2 {
+                    (r, c)
+                } else {
+                    (mbias * r, c)
+                };
+                assert!(c == n, "gemm: bias has {c} columns, out has {n}");
+                assert!(
+                    mbias == 1 || mbias == mo,
+                    "gemm: bias module count {mbias} must be 1 or {mo}"
+                );
+                if mbias == 1 {
+                    0
+                } else {
+                    n
+                }
+            }
+        };
+        GemmGeometry {
+            modules: mo,
+            m,
+            n,
+            k: ak,
+            a_strides,
+            b_strides,
+            bias_module_stride,
+        }
+    }
+
+    pub fn flops(&self) -> f64 {
+        2.0 * (self.modules * self.m * self.n * self.k) as f64
+    }
+}
+
+/// Shared shape check for `sum_rows`: returns `(modules, rows, cols)`.
+pub fn sum_rows_geometry(
+    x: &[usize],
+    mask: Option<&[usize]>,
+    out: &[usize],
+) -> (usize, usize, usize) {
+    let (m, n, c) = module_shape(x);
+    let (mo, co) = match out.len() {
+        1 => (1, out[0]),
+        2 => (out[0], out[1]),
+        _ => panic!("sum_rows: out must be [M, C] or [C], got {out:?}"),
+    };
+    assert!(
+        mo == m && co == c,
+        "sum_rows: x {x:?} gives [{m}, {c}], out is {out:?}"
+    );
+    if let Some(ms) = mask {
+        assert!(
+            ms.iter().product::<usize>() == n,
+            "sum_rows: mask {ms:?} must have {n} elements"
+        );
+    }
+    (m, n, c)
+}
+
+/// Shared shape check for `copy_cols`: returns `(rows, src_cols, dst_cols)`.
+pub fn copy_cols_geometry(
+    src: &[usize],
+    src_col: usize,
+    dst: &[usize],
+    dst_col: usize,
+    ncols: usize,
+) -> (usize, usize, usize) {
+    let sc = *src.last().expect("copy_cols: scalar src");
+    let dc = *dst.last().expect("copy_cols: scalar dst");
+    let sr: usize = src[..src.len() - 1].iter().product();
+    let dr: usize = dst[..dst.len() - 1].iter().product();
+    assert!(
+        sr == dr,
+        "copy_cols: src {src:?} and dst {dst:?} have different row counts"
+    );
+    assert!(
+        src_col + ncols <= sc && dst_col + ncols <= dc,
+        "copy_cols: columns out of range"
+    );
+    (sr, sc, dc)
+}

@@ -1,0 +1,3 @@
+//! rocp-gpu: recurrent off-policy RL whose network math runs on a small backend interface
+//! with two executors: WGSL compute kernels through wgpu, and a native CPU reference.
+pub mod backend;

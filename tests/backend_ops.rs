@@ -1,0 +1,534 @@
+//! Every backend op on the f32 CPU backend and on the wgpu backend (both GEMM kernels) against
+//! the f64 CPU reference, on fresh random inputs with awkward shapes. Outputs are poisoned with
+//! NaN first, so an element an op forgets to write fails. Error bounds are relative Frobenius
+//! errors, stated per op.
+
+mod common;
+
+use common::*;
+use rocp_gpu::backend::cpu::CpuBackend;
+use rocp_gpu::backend::{Act, AdamStep, Backend, Binary, Gemm, TensorView, Unary};
+
+/// Run `f` on the f64 reference, the f32 CPU backend and every GPU variant; compare.
+/// (Arguments are evaluated once per backend: pass plain values, not `rng` calls.)
+macro_rules! parity {
+    ($what:expr, $tol:expr, $gpus:expr, $f:ident $(, $arg:expr)*) => {{
+        let want: Vec<Vec<f64>> = $f(&CpuBackend::<f64>::new() $(, $arg)*);
+        let got32: Vec<Vec<f64>> = $f(&CpuBackend::<f32>::new() $(, $arg)*);
+        for (i, (g, w)) in got32.iter().zip(&want).enumerate() {
+            assert_close(&format!("{} [cpu f32, output {i}]", $what), g, w, $tol);
+        }
+        for gpu in $gpus.iter() {
+            let got: Vec<Vec<f64>> = $f(gpu $(, $arg)*);
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_close(&format!("{} [{}, output {i}]", $what, gpu.describe()), g, w, $tol);
+            }
+        }
+    }};
+}
+
+#[derive(Clone, Copy, Debug)]
+struct GemmCase {
+    modules: usize,
+    shared_a: bool,
+    shared_b: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+    g: Gemm,
+    bias: Option<bool>, // Some(shared)
+    seed: u64,
+}
+
+fn gemm_case<B: Backend>(be: &B, c: GemmCase) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(c.seed);
+    let ma = if c.shared_a { 1 } else { c.modules };
+    let mb = if c.shared_b { 1 } else { c.modules };
+    let a_shape = if c.g.trans_a {
+        [ma, c.k, c.m]
+    } else {
+        [ma, c.m, c.k]
+    };
+    let b_shape = if c.g.trans_b {
+        [mb, c.n, c.k]
+    } else {
+        [mb, c.k, c.n]
+    };
+    let a = up(be, &rng.vec(a_shape.iter().product()), &a_shape);
+    // b lives inside a larger buffer at an odd offset, like a weight inside a parameter set.
+    let pad = 3;
+    let bn: usize = b_shape.iter().product();
+    let b_buf = up(be, &rng.vec(bn + 2 * pad), &[bn + 2 * pad]);
+    let b = b_buf.sub(pad, &b_shape);
+    let bias = c.bias.map(|shared| {
+        let mbias = if shared { 1 } else { c.modules };
+        up(be, &rng.vec(mbias * c.n), &[mbias, c.n])
+    });
+    let out_shape = [c.modules, c.m, c.n];
+    let out = if c.g.accumulate {
+        up(be, &rng.vec(out_shape.iter().product()), &out_shape)
+    } else {
+        poisoned(be, &out_shape)
+    };
+    be.gemm(&a, &b, bias.as_ref(), &out, c.g);
+    vec![down(be, &out)]
+}
+
+#[test]
+fn gemm_matches_f64_reference() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("gemm");
+    let dims = [1usize, 3, 17, 255, 257];
+    let mut cases = 0;
+    for &modules in &[1usize, 5] {
+        for trial in 0..14 {
+            // Keep m*n*k modest: lavapipe runs every case on two cores.
+            let (mut m, mut k, mut n) =
+                (dims[rng.below(5)], dims[rng.below(5)], dims[rng.below(5)]);
+            while m * n * k * modules > 3_000_000 {
+                match rng.below(3) {
+                    0 => m = dims[rng.below(3)],
+                    1 => k = dims[rng.below(3)],
+                    _ => n = dims[rng.below(3)],
+                }
+            }
+            let act = [Act::Identity, Act::Relu, Act::Tanh][trial % 3];
+            let accumulate = trial % 5 == 4;
+            let g = Gemm {
+                trans_a: rng.below(2) == 1,
+                trans_b: rng.below(2) == 1,
+                act: if accumulate { Act::Identity } else { act },
+                accumulate,
+            };
+            let bias = if accumulate || trial % 4 == 0 {
+                None
+            } else {
+                Some(rng.below(2) == 1)
+            };
+            let c = GemmCase {
+                modules,
+                shared_a: modules > 1 && trial % 3 == 0,
+                shared_b: false,
+                m,
+                k,
+                n,
+                g,
+                bias,
+                seed: rng.next_u64(),
+            };
+            // f32 accumulation over k ≤ 257 terms of unit-scale products.
+            parity!(
+                format!("gemm {c:?}"),
+                2e-6 * (k as f64).sqrt().max(1.0),
+                gpus,
+                gemm_case,
+                c
+            );
+            cases += 1;
+        }
+    }
+    // The shapes the agents use: the LSTM gate product and an input projection.
+    for &(m, k, n, modules) in &[
+        (10usize, 256usize, 1024usize, 1usize),
+        (10, 256, 1024, 5),
+        (200, 64, 256, 1),
+    ] {
+        let c = GemmCase {
+            modules,
+            shared_a: true,
+            shared_b: false,
+            m,
+            k,
+            n,
+            g: Gemm::nt(),
+            bias: Some(false),
+            seed: rng.next_u64(),
+        };
+        parity!(format!("gemm {c:?}"), 1e-5, gpus, gemm_case, c);
+        cases += 1;
+    }
+    assert_eq!(cases, 31);
+}
+
+fn unary_case<B: Backend>(be: &B, op: Unary, n: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(seed);
+    let x: Vec<f64> = rng.vec(n).into_iter().map(|v| 4.0 * v).collect();
+    let xt = up(be, &x, &[n]);
+    let out = poisoned(be, &[n]);
+    be.unary(op, &xt, &out);
+    vec![down(be, &out)]
+}
+
+fn binary_case<B: Backend>(be: &B, op: Binary, n: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(seed);
+    let a = up(be, &rng.vec(n), &[n]);
+    let b = up(be, &rng.vec(n), &[n]);
+    let out = poisoned(be, &[n]);
+    be.binary(op, &a, &b, &out);
+    vec![down(be, &out)]
+}
+
+#[test]
+fn elementwise_ops_match_f64_reference() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("elementwise");
+    for &n in &[1usize, 3, 17, 255, 257, 70_001] {
+        for op in [Unary::Relu, Unary::Tanh, Unary::Sigmoid, Unary::Scale(-1.7)] {
+            let seed = rng.next_u64();
+            parity!(
+                format!("unary {op:?} n={n}"),
+                1e-6,
+                gpus,
+                unary_case,
+                op,
+                n,
+                seed
+            );
+        }
+        for op in [
+            Binary::Add,
+            Binary::Sub,
+            Binary::Mul,
+            Binary::ReluGrad,
+            Binary::TanhGrad,
+            Binary::SigmoidGrad,
+        ] {
+            let seed = rng.next_u64();
+            parity!(
+                format!("binary {op:?} n={n}"),
+                1e-6,
+                gpus,
+                binary_case,
+                op,
+                n,
+                seed
+            );
+        }
+    }
+}
+
+fn fill_copy_case<B: Backend>(be: &B, n: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(seed);
+    let a = poisoned(be, &[n]);
+    be.fill(&a, 0.25);
+    let src = up(be, &rng.vec(n + 5), &[n + 5]);
+    let dst = poisoned(be, &[n + 2]);
+    be.copy(&src.sub(5, &[n]), &dst.sub(1, &[n]));
+    vec![down(be, &a), down(be, &dst)[1..n + 1].to_vec()]
+}
+
+#[test]
+fn fill_and_copy_match() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("fill_copy");
+    for &n in &[1usize, 3, 17, 257, 70_001] {
+        let seed = rng.next_u64();
+        parity!(
+            format!("fill/copy n={n}"),
+            1e-7,
+            gpus,
+            fill_copy_case,
+            n,
+            seed
+        );
+    }
+}
+
+fn sum_rows_case<B: Backend>(
+    be: &B,
+    modules: usize,
+    rows: usize,
+    cols: usize,
+    masked: bool,
+    mean: bool,
+    acc: bool,
+    seed: u64,
+) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(seed);
+    let x = up(be, &rng.vec(modules * rows * cols), &[modules, rows, cols]);
+    let mask: Vec<f64> = (0..rows)
+        .map(|i| if i == 0 || rng.below(3) > 0 { 1.0 } else { 0.0 })
+        .collect();
+    let mask = up(be, &mask, &[rows]);
+    let out = if acc {
+        up(be, &rng.vec(modules * cols), &[modules, cols])
+    } else {
+        poisoned(be, &[modules, cols])
+    };
+    be.sum_rows(&x, masked.then_some(&mask), &out, mean, acc);
+    vec![down(be, &out)]
+}
+
+#[test]
+fn masked_reductions_match() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("sum_rows");
+    for &(modules, rows, cols) in &[
+        (1usize, 1usize, 1usize),
+        (1, 3, 17),
+        (5, 257, 3),
+        (5, 17, 255),
+        (1, 2000, 257),
+    ] {
+        for (masked, mean, acc) in [
+            (false, false, false),
+            (true, false, false),
+            (true, true, false),
+            (false, true, true),
+            (true, true, true),
+        ] {
+            let seed = rng.next_u64();
+            parity!(
+                format!("sum_rows {modules}x{rows}x{cols} mask={masked} mean={mean} acc={acc}"),
+                1e-6,
+                gpus,
+                sum_rows_case,
+                modules,
+                rows,
+                cols,
+                masked,
+                mean,
+                acc,
+                seed
+            );
+        }
+    }
+}
+
+fn cols_case<B: Backend>(be: &B, rows: usize, ca: usize, cb: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(seed);
+    let a = up(be, &rng.vec(rows * ca), &[rows, ca]);
+    let b = up(be, &rng.vec(rows * cb), &[rows, cb]);
+    // concat [a | b], then slice b back out
+    let cat = poisoned(be, &[rows, ca + cb]);
+    be.copy_cols(&a, 0, &cat, 0, ca);
+    be.copy_cols(&b, 0, &cat, ca, cb);
+    let back = poisoned(be, &[rows, cb]);
+    be.copy_cols(&cat, ca, &back, 0, cb);
+    // gather rows in a scrambled order with repeats
+    let idx: Vec<u32> = (0..rows + 2).map(|i| ((i * 7 + 3) % rows) as u32).collect();
+    let g = poisoned(be, &[idx.len(), ca + cb]);
+    be.gather_rows(&cat, &idx, &g);
+    vec![down(be, &cat), down(be, &back), down(be, &g)]
+}
+
+#[test]
+fn concat_slice_gather_match() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("cols");
+    for &(rows, ca, cb) in &[
+        (1usize, 1usize, 1usize),
+        (3, 17, 1),
+        (257, 3, 255),
+        (17, 256, 2),
+    ] {
+        let seed = rng.next_u64();
+        parity!(
+            format!("copy_cols/gather {rows}x{ca}+{cb}"),
+            1e-7,
+            gpus,
+            cols_case,
+            rows,
+            ca,
+            cb,
+            seed
+        );
+    }
+}
+
+fn optim_case<B: Backend>(be: &B, n: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(seed);
+    // parameters at an offset inside a parameter buffer
+    let pbuf = up(be, &rng.vec(n + 7), &[n + 7]);
+    let p = pbuf.sub(7, &[n]);
+    let m = be.zeros(&[n]);
+    let v = be.zeros(&[n]);
+    let g = be.zeros(&[n]);
+    for step in 1..=3 {
+        be.write(
+            &g,
+            &rng.vec(n)
+                .iter()
+                .map(|&x| <B::Elem as rocp_gpu::backend::Scalar>::from_f64(x * step as f64))
+                .collect::<Vec<_>>(),
+        );
+        be.adam(&p, &g, &m, &v, AdamStep::new(3e-4 * step as f32, step));
+    }
+    let target = up(be, &rng.vec(n), &[n]);
+    be.polyak(&target, &p, 0.995);
+    let ss = poisoned(be, &[1]);
+    be.sum_squares(&g, &ss);
+    let clipped = up(be, &rng.vec(n), &[n]);
+    let ss2 = be.zeros(&[1]);
+    be.sum_squares(&clipped, &ss2);
+    be.clip_by_norm(&clipped, &ss2, 0.5);
+    let unclipped = up(be, &rng.vec(n), &[n]);
+    let big = up(be, &[1e12], &[1]);
+    be.clip_by_norm(&unclipped, &big, 1e7); // norm 1e6 < max: unchanged
+    vec![
+        down(be, &pbuf),
+        down(be, &m),
+        down(be, &v),
+        down(be, &target),
+        down(be, &ss),
+        down(be, &clipped),
+        down(be, &unclipped),
+    ]
+}
+
+#[test]
+fn optimiser_ops_match() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("optim");
+    for &n in &[1usize, 3, 17, 257, 100_003] {
+        let seed = rng.next_u64();
+        parity!(
+            format!("adam/polyak/norm n={n}"),
+            5e-6,
+            gpus,
+            optim_case,
+            n,
+            seed
+        );
+    }
+}
+
+fn randn_case<B: Backend>(be: &B, n: usize, key: u64, ctr: u64) -> Vec<Vec<f64>> {
+    let a = poisoned(be, &[n]);
+    be.randn(&a, key, ctr);
+    // the same stream read from an offset continues it exactly
+    let b = poisoned(be, &[n - 3]);
+    be.randn(&b, key, ctr + 3);
+    vec![down(be, &a), down(be, &b)]
+}
+
+#[test]
+fn randn_is_the_same_stream_everywhere() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("randn");
+    for &n in &[4usize, 17, 257, 70_001] {
+        let key = rng.next_u64();
+        // counters near 2^32 exercise the 64-bit carry in the shader
+        let ctr = if n == 17 {
+            (1u64 << 32) - 5
+        } else {
+            rng.next_u64() >> 8
+        };
+        parity!(format!("randn n={n}"), 2e-5, gpus, randn_case, n, key, ctr);
+        let be = CpuBackend::<f64>::new();
+        let r = randn_case(&be, n, key, ctr);
+        assert_eq!(&r[0][3..], &r[1][..], "stream offset");
+    }
+    // moments of a long stream
+    let be = CpuBackend::<f32>::new();
+    let t = be.zeros(&[400_000]);
+    be.randn(&t, 11, 0);
+    let v = be.read(&t);
+    let mean = v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / v.len() as f64;
+    assert!(
+        mean.abs() < 0.01 && (var - 1.0).abs() < 0.01,
+        "mean {mean} var {var}"
+    );
+}
+
+fn nan_case<B: Backend>(be: &B) -> Vec<Vec<f64>> {
+    let n = 17;
+    let mut x = vec![0.5; n];
+    x[3] = f64::NAN;
+    let xt = up(be, &x, &[1, n]);
+    let mut outs = Vec::new();
+    for op in [Unary::Relu, Unary::Tanh, Unary::Sigmoid, Unary::Scale(2.0)] {
+        let o = poisoned(be, &[1, n]);
+        be.unary(op, &xt, &o);
+        outs.push(down(be, &o));
+    }
+    let neg = up(be, &vec![-0.5; n], &[1, n]);
+    for op in [
+        Binary::Add,
+        Binary::Mul,
+        Binary::ReluGrad,
+        Binary::TanhGrad,
+        Binary::SigmoidGrad,
+    ] {
+        let o = poisoned(be, &[1, n]);
+        be.binary(op, &xt, &neg, &o); // NaN as dy
+        outs.push(down(be, &o));
+        let o = poisoned(be, &[1, n]);
+        be.binary(op, &neg, &xt, &o); // NaN as y
+        outs.push(down(be, &o));
+    }
+    // a NaN in a GEMM input reaches its row (with ReLU fused) and the column sums
+    let w = up(be, &vec![-0.1; n * 4], &[4, n]);
+    let o = poisoned(be, &[1, 4]);
+    be.gemm(&xt, &w, None, &o, Gemm::nt().act(Act::Relu));
+    outs.push(down(be, &o));
+    let s = poisoned(be, &[n]);
+    be.sum_rows(&xt, None, &s.reshape(&[1, n]), false, false);
+    outs.push(down(be, &s));
+    let ss = poisoned(be, &[1]);
+    be.sum_squares(&xt, &ss);
+    outs.push(down(be, &ss));
+    let p = up(be, &vec![1.0; n], &[n]);
+    let (m, v) = (be.zeros(&[n]), be.zeros(&[n]));
+    be.adam(&p, &xt.reshape(&[n]), &m, &v, AdamStep::new(1e-3, 1));
+    outs.push(down(be, &p));
+    outs
+}
+
+#[test]
+fn nan_inputs_propagate() {
+    let gpus = gpu_variants();
+    // rel_err treats a NaN mismatch as infinite error, so this checks the NaN pattern exactly.
+    parity!("NaN propagation", 1e-6, gpus, nan_case);
+    let be = CpuBackend::<f64>::new();
+    let outs = nan_case(&be);
+    for (i, o) in outs.iter().enumerate() {
+        assert!(
+            o.iter().any(|v| v.is_nan()),
+            "output {i} lost the NaN: {o:?}"
+        );
+    }
+}
+
+#[test]
+#[should_panic(expected = "shares storage")]
+fn aliasing_is_rejected_on_cpu() {
+    let be = CpuBackend::<f32>::new();
+    let t = be.zeros(&[8]);
+    be.unary(Unary::Relu, &t.sub(0, &[4]), &t.sub(4, &[4]));
+}
+
+#[test]
+#[should_panic(expected = "shares storage")]
+fn aliasing_is_rejected_on_gpu() {
+    let be = software();
+    let t = be.zeros(&[8]);
+    be.unary(Unary::Relu, &t.sub(0, &[4]), &t.sub(4, &[4]));
+}
+
+#[test]
+fn gpu_records_until_read() {
+    let be = software();
+    let x = be.from_host(&[1.0, -2.0, 3.0], &[3]);
+    let y = be.zeros(&[3]);
+    let z = be.zeros(&[3]);
+    let submits = be.submit_count();
+    for _ in 0..10 {
+        be.unary(Unary::Relu, &x, &y);
+        be.unary(Unary::Scale(2.0), &y, &z);
+    }
+    assert_eq!(be.submit_count(), submits, "ops must only record");
+    assert_eq!(be.read(&z), vec![2.0, 0.0, 6.0]);
+    assert_eq!(
+        be.submit_count(),
+        submits + 1,
+        "one submission for all recorded work"
+    );
+    // writes keep program order with recorded work
+    be.unary(Unary::Scale(3.0), &x, &y);
+    be.write(&x, &[5.0, 5.0, 5.0]);
+    be.unary(Unary::Scale(1.0), &x, &z);
+    assert_eq!(be.read(&y), vec![3.0, -6.0, 9.0]);
+    assert_eq!(be.read(&z), vec![5.0, 5.0, 5.0]);
+}
