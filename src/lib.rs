@@ -1,3 +1,5 @@
 //! rocp-gpu: recurrent off-policy RL whose network math runs on a small backend interface
 //! with two executors: WGSL compute kernels through wgpu, and a native CPU reference.
 pub mod backend;
+pub mod bench;
+pub mod info;

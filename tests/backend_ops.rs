@@ -44,16 +44,8 @@ fn gemm_case<B: Backend>(be: &B, c: GemmCase) -> Vec<Vec<f64>> {
     let mut rng = Rng::seeded(c.seed);
     let ma = if c.shared_a { 1 } else { c.modules };
     let mb = if c.shared_b { 1 } else { c.modules };
-    let a_shape = if c.g.trans_a {
-        [ma, c.k, c.m]
-    } else {
-        [ma, c.m, c.k]
-    };
-    let b_shape = if c.g.trans_b {
-        [mb, c.n, c.k]
-    } else {
-        [mb, c.k, c.n]
-    };
+    let a_shape = if c.g.trans_a { [ma, c.k, c.m] } else { [ma, c.m, c.k] };
+    let b_shape = if c.g.trans_b { [mb, c.n, c.k] } else { [mb, c.k, c.n] };
     let a = up(be, &rng.vec(a_shape.iter().product()), &a_shape);
     // b lives inside a larger buffer at an odd offset, like a weight inside a parameter set.
     let pad = 3;
@@ -83,8 +75,7 @@ fn gemm_matches_f64_reference() {
     for &modules in &[1usize, 5] {
         for trial in 0..14 {
             // Keep m*n*k modest: lavapipe runs every case on two cores.
-            let (mut m, mut k, mut n) =
-                (dims[rng.below(5)], dims[rng.below(5)], dims[rng.below(5)]);
+            let (mut m, mut k, mut n) = (dims[rng.below(5)], dims[rng.below(5)], dims[rng.below(5)]);
             while m * n * k * modules > 3_000_000 {
                 match rng.below(3) {
                     0 => m = dims[rng.below(3)],
@@ -100,11 +91,7 @@ fn gemm_matches_f64_reference() {
                 act: if accumulate { Act::Identity } else { act },
                 accumulate,
             };
-            let bias = if accumulate || trial % 4 == 0 {
-                None
-            } else {
-                Some(rng.below(2) == 1)
-            };
+            let bias = if accumulate || trial % 4 == 0 { None } else { Some(rng.below(2) == 1) };
             let c = GemmCase {
                 modules,
                 shared_a: modules > 1 && trial % 3 == 0,
@@ -117,22 +104,12 @@ fn gemm_matches_f64_reference() {
                 seed: rng.next_u64(),
             };
             // f32 accumulation over k ≤ 257 terms of unit-scale products.
-            parity!(
-                format!("gemm {c:?}"),
-                2e-6 * (k as f64).sqrt().max(1.0),
-                gpus,
-                gemm_case,
-                c
-            );
+            parity!(format!("gemm {c:?}"), 2e-6 * (k as f64).sqrt().max(1.0), gpus, gemm_case, c);
             cases += 1;
         }
     }
     // The shapes the agents use: the LSTM gate product and an input projection.
-    for &(m, k, n, modules) in &[
-        (10usize, 256usize, 1024usize, 1usize),
-        (10, 256, 1024, 5),
-        (200, 64, 256, 1),
-    ] {
+    for &(m, k, n, modules) in &[(10usize, 256usize, 1024usize, 1usize), (10, 256, 1024, 5), (200, 64, 256, 1)] {
         let c = GemmCase {
             modules,
             shared_a: true,
@@ -175,34 +152,11 @@ fn elementwise_ops_match_f64_reference() {
     for &n in &[1usize, 3, 17, 255, 257, 70_001] {
         for op in [Unary::Relu, Unary::Tanh, Unary::Sigmoid, Unary::Scale(-1.7)] {
             let seed = rng.next_u64();
-            parity!(
-                format!("unary {op:?} n={n}"),
-                1e-6,
-                gpus,
-                unary_case,
-                op,
-                n,
-                seed
-            );
+            parity!(format!("unary {op:?} n={n}"), 1e-6, gpus, unary_case, op, n, seed);
         }
-        for op in [
-            Binary::Add,
-            Binary::Sub,
-            Binary::Mul,
-            Binary::ReluGrad,
-            Binary::TanhGrad,
-            Binary::SigmoidGrad,
-        ] {
+        for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::ReluGrad, Binary::TanhGrad, Binary::SigmoidGrad] {
             let seed = rng.next_u64();
-            parity!(
-                format!("binary {op:?} n={n}"),
-                1e-6,
-                gpus,
-                binary_case,
-                op,
-                n,
-                seed
-            );
+            parity!(format!("binary {op:?} n={n}"), 1e-6, gpus, binary_case, op, n, seed);
         }
     }
 }
@@ -223,14 +177,7 @@ fn fill_and_copy_match() {
     let mut rng = Rng::fresh("fill_copy");
     for &n in &[1usize, 3, 17, 257, 70_001] {
         let seed = rng.next_u64();
-        parity!(
-            format!("fill/copy n={n}"),
-            1e-7,
-            gpus,
-            fill_copy_case,
-            n,
-            seed
-        );
+        parity!(format!("fill/copy n={n}"), 1e-7, gpus, fill_copy_case, n, seed);
     }
 }
 
@@ -246,15 +193,9 @@ fn sum_rows_case<B: Backend>(
 ) -> Vec<Vec<f64>> {
     let mut rng = Rng::seeded(seed);
     let x = up(be, &rng.vec(modules * rows * cols), &[modules, rows, cols]);
-    let mask: Vec<f64> = (0..rows)
-        .map(|i| if i == 0 || rng.below(3) > 0 { 1.0 } else { 0.0 })
-        .collect();
+    let mask: Vec<f64> = (0..rows).map(|i| if i == 0 || rng.below(3) > 0 { 1.0 } else { 0.0 }).collect();
     let mask = up(be, &mask, &[rows]);
-    let out = if acc {
-        up(be, &rng.vec(modules * cols), &[modules, cols])
-    } else {
-        poisoned(be, &[modules, cols])
-    };
+    let out = if acc { up(be, &rng.vec(modules * cols), &[modules, cols]) } else { poisoned(be, &[modules, cols]) };
     be.sum_rows(&x, masked.then_some(&mask), &out, mean, acc);
     vec![down(be, &out)]
 }
@@ -263,20 +204,10 @@ fn sum_rows_case<B: Backend>(
 fn masked_reductions_match() {
     let gpus = gpu_variants();
     let mut rng = Rng::fresh("sum_rows");
-    for &(modules, rows, cols) in &[
-        (1usize, 1usize, 1usize),
-        (1, 3, 17),
-        (5, 257, 3),
-        (5, 17, 255),
-        (1, 2000, 257),
-    ] {
-        for (masked, mean, acc) in [
-            (false, false, false),
-            (true, false, false),
-            (true, true, false),
-            (false, true, true),
-            (true, true, true),
-        ] {
+    for &(modules, rows, cols) in &[(1usize, 1usize, 1usize), (1, 3, 17), (5, 257, 3), (5, 17, 255), (1, 2000, 257)] {
+        for (masked, mean, acc) in
+            [(false, false, false), (true, false, false), (true, true, false), (false, true, true), (true, true, true)]
+        {
             let seed = rng.next_u64();
             parity!(
                 format!("sum_rows {modules}x{rows}x{cols} mask={masked} mean={mean} acc={acc}"),
@@ -316,23 +247,9 @@ fn cols_case<B: Backend>(be: &B, rows: usize, ca: usize, cb: usize, seed: u64) -
 fn concat_slice_gather_match() {
     let gpus = gpu_variants();
     let mut rng = Rng::fresh("cols");
-    for &(rows, ca, cb) in &[
-        (1usize, 1usize, 1usize),
-        (3, 17, 1),
-        (257, 3, 255),
-        (17, 256, 2),
-    ] {
+    for &(rows, ca, cb) in &[(1usize, 1usize, 1usize), (3, 17, 1), (257, 3, 255), (17, 256, 2)] {
         let seed = rng.next_u64();
-        parity!(
-            format!("copy_cols/gather {rows}x{ca}+{cb}"),
-            1e-7,
-            gpus,
-            cols_case,
-            rows,
-            ca,
-            cb,
-            seed
-        );
+        parity!(format!("copy_cols/gather {rows}x{ca}+{cb}"), 1e-7, gpus, cols_case, rows, ca, cb, seed);
     }
 }
 
@@ -382,14 +299,7 @@ fn optimiser_ops_match() {
     let mut rng = Rng::fresh("optim");
     for &n in &[1usize, 3, 17, 257, 100_003] {
         let seed = rng.next_u64();
-        parity!(
-            format!("adam/polyak/norm n={n}"),
-            5e-6,
-            gpus,
-            optim_case,
-            n,
-            seed
-        );
+        parity!(format!("adam/polyak/norm n={n}"), 5e-6, gpus, optim_case, n, seed);
     }
 }
 
@@ -409,11 +319,7 @@ fn randn_is_the_same_stream_everywhere() {
     for &n in &[4usize, 17, 257, 70_001] {
         let key = rng.next_u64();
         // counters near 2^32 exercise the 64-bit carry in the shader
-        let ctr = if n == 17 {
-            (1u64 << 32) - 5
-        } else {
-            rng.next_u64() >> 8
-        };
+        let ctr = if n == 17 { (1u64 << 32) - 5 } else { rng.next_u64() >> 8 };
         parity!(format!("randn n={n}"), 2e-5, gpus, randn_case, n, key, ctr);
         let be = CpuBackend::<f64>::new();
         let r = randn_case(&be, n, key, ctr);
@@ -426,10 +332,7 @@ fn randn_is_the_same_stream_everywhere() {
     let v = be.read(&t);
     let mean = v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
     let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / v.len() as f64;
-    assert!(
-        mean.abs() < 0.01 && (var - 1.0).abs() < 0.01,
-        "mean {mean} var {var}"
-    );
+    assert!(mean.abs() < 0.01 && (var - 1.0).abs() < 0.01, "mean {mean} var {var}");
 }
 
 fn nan_case<B: Backend>(be: &B) -> Vec<Vec<f64>> {
@@ -444,13 +347,7 @@ fn nan_case<B: Backend>(be: &B) -> Vec<Vec<f64>> {
         outs.push(down(be, &o));
     }
     let neg = up(be, &vec![-0.5; n], &[1, n]);
-    for op in [
-        Binary::Add,
-        Binary::Mul,
-        Binary::ReluGrad,
-        Binary::TanhGrad,
-        Binary::SigmoidGrad,
-    ] {
+    for op in [Binary::Add, Binary::Mul, Binary::ReluGrad, Binary::TanhGrad, Binary::SigmoidGrad] {
         let o = poisoned(be, &[1, n]);
         be.binary(op, &xt, &neg, &o); // NaN as dy
         outs.push(down(be, &o));
@@ -484,10 +381,7 @@ fn nan_inputs_propagate() {
     let be = CpuBackend::<f64>::new();
     let outs = nan_case(&be);
     for (i, o) in outs.iter().enumerate() {
-        assert!(
-            o.iter().any(|v| v.is_nan()),
-            "output {i} lost the NaN: {o:?}"
-        );
+        assert!(o.iter().any(|v| v.is_nan()), "output {i} lost the NaN: {o:?}");
     }
 }
 
@@ -520,11 +414,7 @@ fn gpu_records_until_read() {
     }
     assert_eq!(be.submit_count(), submits, "ops must only record");
     assert_eq!(be.read(&z), vec![2.0, 0.0, 6.0]);
-    assert_eq!(
-        be.submit_count(),
-        submits + 1,
-        "one submission for all recorded work"
-    );
+    assert_eq!(be.submit_count(), submits + 1, "one submission for all recorded work");
     // writes keep program order with recorded work
     be.unary(Unary::Scale(3.0), &x, &y);
     be.write(&x, &[5.0, 5.0, 5.0]);

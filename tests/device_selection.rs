@@ -17,25 +17,15 @@ fn gpu_without_hardware_is_a_clear_error() {
             assert!(!has_hw, "a hardware adapter exists but gpu failed: {e}");
             let msg = e.to_string();
             assert!(msg.contains("no hardware GPU"), "{msg}");
-            assert!(
-                msg.contains("--device"),
-                "the message should say what to use instead: {msg}"
-            );
+            assert!(msg.contains("--device"), "the message should say what to use instead: {msg}");
         }
     }
     // The same holds with no adapters at all, whatever this machine has.
-    let e = device::resolve_from(DeviceChoice::Gpu, Vec::new())
-        .unwrap_err()
-        .to_string();
+    let e = device::resolve_from(DeviceChoice::Gpu, Vec::new()).unwrap_err().to_string();
     assert!(e.contains("no hardware GPU") && e.contains("none"), "{e}");
-    let e = device::resolve_from(DeviceChoice::Software, Vec::new())
-        .unwrap_err()
-        .to_string();
+    let e = device::resolve_from(DeviceChoice::Software, Vec::new()).unwrap_err().to_string();
     assert!(e.contains("mesa-vulkan-drivers"), "{e}");
-    assert!(matches!(
-        device::resolve_from(DeviceChoice::Auto, Vec::new()),
-        Ok(DeviceKind::Cpu)
-    ));
+    assert!(matches!(device::resolve_from(DeviceChoice::Auto, Vec::new()), Ok(DeviceKind::Cpu)));
 }
 
 #[test]
@@ -50,17 +40,12 @@ fn software_is_vulkan_lavapipe_and_works() {
 
 #[test]
 fn auto_prefers_hardware_else_cpu() {
-    let has_hw = device::adapters()
-        .iter()
-        .any(|a| device::is_hardware(&a.get_info()));
+    let has_hw = device::adapters().iter().any(|a| device::is_hardware(&a.get_info()));
     match device::resolve(DeviceChoice::Auto).unwrap() {
         DeviceKind::Cpu => assert!(!has_hw),
         DeviceKind::Wgpu(a) => assert!(device::is_hardware(&a.get_info())),
     }
-    assert!(matches!(
-        device::resolve(DeviceChoice::Cpu).unwrap(),
-        DeviceKind::Cpu
-    ));
+    assert!(matches!(device::resolve(DeviceChoice::Cpu).unwrap(), DeviceKind::Cpu));
 }
 
 #[test]
@@ -75,8 +60,5 @@ fn device_names_parse_or_list_choices() {
         assert_eq!(c.to_string(), s);
     }
     let e = "cuda".parse::<DeviceChoice>().unwrap_err().to_string();
-    assert!(
-        e.contains("cuda") && e.contains("auto, gpu, cpu, software"),
-        "{e}"
-    );
+    assert!(e.contains("cuda") && e.contains("auto, gpu, cpu, software"), "{e}");
 }

@@ -13,23 +13,16 @@ fn every_shader_file_is_listed() {
     on_disk.sort();
     let mut listed: Vec<String> = SHADERS.iter().map(|(n, _)| n.to_string()).collect();
     listed.sort();
-    assert_eq!(
-        on_disk, listed,
-        "shaders/ and backend::gpu::SHADERS must list the same files"
-    );
+    assert_eq!(on_disk, listed, "shaders/ and backend::gpu::SHADERS must list the same files");
 }
 
 #[test]
 fn naga_validates_every_shader() {
     for (name, src) in SHADERS {
-        let module = naga::front::wgsl::parse_str(src)
+        let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::IMMEDIATES)
+            .validate(&module)
             .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
-        naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::IMMEDIATES,
-        )
-        .validate(&module)
-        .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         assert!(!module.entry_points.is_empty(), "{name} has no entry point");
     }
 }

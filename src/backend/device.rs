@@ -107,8 +107,7 @@ pub fn is_hardware(info: &wgpu::AdapterInfo) -> bool {
     info.device_type != wgpu::DeviceType::Cpu
 }
 
-const NO_VULKAN_HINT: &str =
-    "no Vulkan software adapter found. On Debian/Ubuntu install Mesa's lavapipe driver: \
+const NO_VULKAN_HINT: &str = "no Vulkan software adapter found. On Debian/Ubuntu install Mesa's lavapipe driver: \
      `apt-get install -y mesa-vulkan-drivers libvulkan1` (or use --device cpu)";
 
 /// Resolve a device choice against the adapters present.
@@ -123,18 +122,11 @@ pub fn resolve_from(choice: DeviceChoice, mut list: Vec<wgpu::Adapter>) -> Resul
         DeviceChoice::Cpu => Ok(DeviceKind::Cpu),
         DeviceChoice::Auto => Ok(hardware.map(DeviceKind::Wgpu).unwrap_or(DeviceKind::Cpu)),
         DeviceChoice::Gpu => hardware.map(DeviceKind::Wgpu).ok_or_else(|| {
-            let seen: Vec<String> = list
-                .iter()
-                .map(|a| describe_adapter(&a.get_info()))
-                .collect();
+            let seen: Vec<String> = list.iter().map(|a| describe_adapter(&a.get_info())).collect();
             anyhow!(
                 "--device gpu: no hardware GPU adapter found (adapters seen: {}). \
                  Use --device auto or cpu to run on the CPU, or software for the lavapipe adapter",
-                if seen.is_empty() {
-                    "none".to_string()
-                } else {
-                    seen.join("; ")
-                }
+                if seen.is_empty() { "none".to_string() } else { seen.join("; ") }
             )
         }),
         DeviceChoice::Software => list
@@ -149,8 +141,5 @@ pub fn resolve_from(choice: DeviceChoice, mut list: Vec<wgpu::Adapter>) -> Resul
 }
 
 pub fn describe_adapter(i: &wgpu::AdapterInfo) -> String {
-    format!(
-        "{} ({:?}, {:?}, driver {} {})",
-        i.name, i.backend, i.device_type, i.driver, i.driver_info
-    )
+    format!("{} ({:?}, {:?}, driver {} {})", i.name, i.backend, i.device_type, i.driver, i.driver_info)
 }

@@ -60,12 +60,7 @@ pub struct Gemm {
 
 impl Default for Gemm {
     fn default() -> Self {
-        Gemm {
-            trans_a: false,
-            trans_b: false,
-            act: Act::Identity,
-            accumulate: false,
-        }
+        Gemm { trans_a: false, trans_b: false, act: Act::Identity, accumulate: false }
     }
 }
 
@@ -74,16 +69,10 @@ impl Gemm {
         Self::default()
     }
     pub fn nt() -> Self {
-        Gemm {
-            trans_b: true,
-            ..Self::default()
-        }
+        Gemm { trans_b: true, ..Self::default() }
     }
     pub fn tn() -> Self {
-        Gemm {
-            trans_a: true,
-            ..Self::default()
-        }
+        Gemm { trans_a: true, ..Self::default() }
     }
     pub fn act(mut self, act: Act) -> Self {
         self.act = act;
@@ -133,22 +122,13 @@ pub struct AdamStep {
 
 impl AdamStep {
     pub fn new(lr: f32, step: u32) -> Self {
-        AdamStep {
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            step,
-        }
+        AdamStep { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, step }
     }
     /// The two bias-correction factors, computed once on the host in f64 so both backends use
     /// the same values.
     pub fn corrections(&self) -> (f64, f64) {
         let t = self.step.max(1) as i32;
-        (
-            1.0 - (self.beta1 as f64).powi(t),
-            1.0 - (self.beta2 as f64).powi(t),
-        )
+        (1.0 - (self.beta1 as f64).powi(t), 1.0 - (self.beta2 as f64).powi(t))
     }
 }
 
@@ -200,14 +180,7 @@ pub trait Backend {
     fn copy(&self, src: &Self::Tensor, dst: &Self::Tensor);
 
     /// Module-batched matrix product with optional transposes, bias and fused activation.
-    fn gemm(
-        &self,
-        a: &Self::Tensor,
-        b: &Self::Tensor,
-        bias: Option<&Self::Tensor>,
-        out: &Self::Tensor,
-        g: Gemm,
-    );
+    fn gemm(&self, a: &Self::Tensor, b: &Self::Tensor, bias: Option<&Self::Tensor>, out: &Self::Tensor, g: Gemm);
 
     fn unary(&self, op: Unary, x: &Self::Tensor, out: &Self::Tensor);
     fn binary(&self, op: Binary, a: &Self::Tensor, b: &Self::Tensor, out: &Self::Tensor);
@@ -215,40 +188,19 @@ pub trait Backend {
     /// Column sums over rows: `x` is `[M, N, C]` (or `[N, C]`), `out` is `[M, C]`,
     /// `out[m, c] (+)= Σ_n mask[n] · x[m, n, c]`, divided by `Σ_n mask[n]` (or `N` without a mask)
     /// when `mean`. `mask` is `[N]`, shared by the modules. `accumulate` adds to `out`.
-    fn sum_rows(
-        &self,
-        x: &Self::Tensor,
-        mask: Option<&Self::Tensor>,
-        out: &Self::Tensor,
-        mean: bool,
-        accumulate: bool,
-    );
+    fn sum_rows(&self, x: &Self::Tensor, mask: Option<&Self::Tensor>, out: &Self::Tensor, mean: bool, accumulate: bool);
 
     /// Copy `ncols` columns: `dst[r, dst_col + j] = src[r, src_col + j]` for every row `r`
     /// (the last dimension is the column; all leading dimensions are rows and must agree).
     /// Concatenation and slicing along features are both made of this.
-    fn copy_cols(
-        &self,
-        src: &Self::Tensor,
-        src_col: usize,
-        dst: &Self::Tensor,
-        dst_col: usize,
-        ncols: usize,
-    );
+    fn copy_cols(&self, src: &Self::Tensor, src_col: usize, dst: &Self::Tensor, dst_col: usize, ncols: usize);
 
     /// `out[i, :] = src[idx[i], :]` over the last dimension (`src` `[R, C]`, `out` `[len(idx), C]`).
     fn gather_rows(&self, src: &Self::Tensor, idx: &[u32], out: &Self::Tensor);
 
     /// One bias-corrected Adam step, in place over `params`, `m`, `v` (flat, same length as
     /// `grads`).
-    fn adam(
-        &self,
-        params: &Self::Tensor,
-        grads: &Self::Tensor,
-        m: &Self::Tensor,
-        v: &Self::Tensor,
-        step: AdamStep,
-    );
+    fn adam(&self, params: &Self::Tensor, grads: &Self::Tensor, m: &Self::Tensor, v: &Self::Tensor, step: AdamStep);
 
     /// `target = rho · target + (1 − rho) · source`, in place.
     fn polyak(&self, target: &Self::Tensor, source: &Self::Tensor, rho: f32);
@@ -291,13 +243,7 @@ pub struct GemmGeometry {
 }
 
 impl GemmGeometry {
-    pub fn new(
-        a: &[usize],
-        b: &[usize],
-        bias: Option<&[usize]>,
-        out: &[usize],
-        g: &Gemm,
-    ) -> GemmGeometry {
+    pub fn new(a: &[usize], b: &[usize], bias: Option<&[usize]>, out: &[usize], g: &Gemm) -> GemmGeometry {
         let (ma, ar, ac) = module_shape(a);
         let (mb, br, bc) = module_shape(b);
         let (mo, m, n) = module_shape(out);
@@ -316,26 +262,10 @@ impl GemmGeometry {
             "gemm: accumulate needs Act::Identity and no bias"
         );
         // op(a)[i, kk] = a[i, kk] or a[kk, i]
-        let a_strides = if g.trans_a {
-            [1, ac, ar * ac]
-        } else {
-            [ac, 1, ar * ac]
-        };
-        let b_strides = if g.trans_b {
-            [1, bc, br * bc]
-        } else {
-            [bc, 1, br * bc]
-        };
-        let a_strides = [
-            a_strides[0],
-            a_strides[1],
-            if ma == 1 { 0 } else { a_strides[2] },
-        ];
-        let b_strides = [
-            b_strides[0],
-            b_strides[1],
-            if mb == 1 { 0 } else { b_strides[2] },
-        ];
+        let a_strides = if g.trans_a { [1, ac, ar * ac] } else { [ac, 1, ar * ac] };
+        let b_strides = if g.trans_b { [1, bc, br * bc] } else { [bc, 1, br * bc] };
+        let a_strides = [a_strides[0], a_strides[1], if ma == 1 { 0 } else { a_strides[2] }];
+        let b_strides = [b_strides[0], b_strides[1], if mb == 1 { 0 } else { b_strides[2] }];
         let bias_module_stride = match bias {
             None => 0,
             Some(s) => {
@@ -348,10 +278,7 @@ impl GemmGeometry {
                     (mbias * r, c)
                 };
                 assert!(c == n, "gemm: bias has {c} columns, out has {n}");
-                assert!(
-                    mbias == 1 || mbias == mo,
-                    "gemm: bias module count {mbias} must be 1 or {mo}"
-                );
+                assert!(mbias == 1 || mbias == mo, "gemm: bias module count {mbias} must be 1 or {mo}");
                 if mbias == 1 {
                     0
                 } else {
@@ -359,15 +286,7 @@ impl GemmGeometry {
                 }
             }
         };
-        GemmGeometry {
-            modules: mo,
-            m,
-            n,
-            k: ak,
-            a_strides,
-            b_strides,
-            bias_module_stride,
-        }
+        GemmGeometry { modules: mo, m, n, k: ak, a_strides, b_strides, bias_module_stride }
     }
 
     pub fn flops(&self) -> f64 {
@@ -376,26 +295,16 @@ impl GemmGeometry {
 }
 
 /// Shared shape check for `sum_rows`: returns `(modules, rows, cols)`.
-pub fn sum_rows_geometry(
-    x: &[usize],
-    mask: Option<&[usize]>,
-    out: &[usize],
-) -> (usize, usize, usize) {
+pub fn sum_rows_geometry(x: &[usize], mask: Option<&[usize]>, out: &[usize]) -> (usize, usize, usize) {
     let (m, n, c) = module_shape(x);
     let (mo, co) = match out.len() {
         1 => (1, out[0]),
         2 => (out[0], out[1]),
         _ => panic!("sum_rows: out must be [M, C] or [C], got {out:?}"),
     };
-    assert!(
-        mo == m && co == c,
-        "sum_rows: x {x:?} gives [{m}, {c}], out is {out:?}"
-    );
+    assert!(mo == m && co == c, "sum_rows: x {x:?} gives [{m}, {c}], out is {out:?}");
     if let Some(ms) = mask {
-        assert!(
-            ms.iter().product::<usize>() == n,
-            "sum_rows: mask {ms:?} must have {n} elements"
-        );
+        assert!(ms.iter().product::<usize>() == n, "sum_rows: mask {ms:?} must have {n} elements");
     }
     (m, n, c)
 }
@@ -412,13 +321,7 @@ pub fn copy_cols_geometry(
     let dc = *dst.last().expect("copy_cols: scalar dst");
     let sr: usize = src[..src.len() - 1].iter().product();
     let dr: usize = dst[..dst.len() - 1].iter().product();
-    assert!(
-        sr == dr,
-        "copy_cols: src {src:?} and dst {dst:?} have different row counts"
-    );
-    assert!(
-        src_col + ncols <= sc && dst_col + ncols <= dc,
-        "copy_cols: columns out of range"
-    );
+    assert!(sr == dr, "copy_cols: src {src:?} and dst {dst:?} have different row counts");
+    assert!(src_col + ncols <= sc && dst_col + ncols <= dc, "copy_cols: columns out of range");
     (sr, sc, dc)
 }

@@ -46,10 +46,7 @@ pub fn word_to_unit(w: u32) -> f64 {
 /// Four standard normals of block `block` of stream `key`, computed in f32 arithmetic exactly as
 /// the WGSL kernel does (so the two backends agree to float rounding).
 pub fn normal_block_f32(key: u64, block: u64) -> [f32; 4] {
-    let w = philox4x32_10(
-        [block as u32, (block >> 32) as u32, 0, 0],
-        [key as u32, (key >> 32) as u32],
-    );
+    let w = philox4x32_10([block as u32, (block >> 32) as u32, 0, 0], [key as u32, (key >> 32) as u32]);
     let u = |x: u32| (((x >> 8) as f32) + 0.5) / 16_777_216.0;
     let two_pi = std::f32::consts::TAU;
     let r0 = (-2.0 * u(w[0]).ln()).sqrt();
@@ -61,10 +58,7 @@ pub fn normal_block_f32(key: u64, block: u64) -> [f32; 4] {
 
 /// Same as [`normal_block_f32`] in f64 arithmetic (for the f64 CPU backend).
 pub fn normal_block_f64(key: u64, block: u64) -> [f64; 4] {
-    let w = philox4x32_10(
-        [block as u32, (block >> 32) as u32, 0, 0],
-        [key as u32, (key >> 32) as u32],
-    );
+    let w = philox4x32_10([block as u32, (block >> 32) as u32, 0, 0], [key as u32, (key >> 32) as u32]);
     let two_pi = std::f64::consts::TAU;
     let r0 = (-2.0 * word_to_unit(w[0]).ln()).sqrt();
     let r1 = (-2.0 * word_to_unit(w[2]).ln()).sqrt();
@@ -80,19 +74,10 @@ mod tests {
     /// Known-answer vectors from the Random123 distribution (kat_vectors, philox4x32 10).
     #[test]
     fn philox_known_answers() {
+        assert_eq!(philox4x32_10([0; 4], [0; 2]), [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]);
+        assert_eq!(philox4x32_10([u32::MAX; 4], [u32::MAX; 2]), [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd]);
         assert_eq!(
-            philox4x32_10([0; 4], [0; 2]),
-            [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]
-        );
-        assert_eq!(
-            philox4x32_10([u32::MAX; 4], [u32::MAX; 2]),
-            [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd]
-        );
-        assert_eq!(
-            philox4x32_10(
-                [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344],
-                [0xa4093822, 0x299f31d0]
-            ),
+            philox4x32_10([0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344], [0xa4093822, 0x299f31d0]),
             [0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1]
         );
     }

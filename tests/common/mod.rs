@@ -8,18 +8,13 @@ use rocp_gpu::backend::{Backend, Scalar, TensorView};
 /// The Vulkan software adapter (lavapipe). Fails, never skips, when it is missing: CI must
 /// install `mesa-vulkan-drivers`, and a silent fallback to another API must not pass.
 pub fn software() -> GpuBackend {
-    let adapter = match device::resolve(DeviceChoice::Software)
-        .expect("software Vulkan adapter (install mesa-vulkan-drivers)")
-    {
-        DeviceKind::Wgpu(a) => a,
-        DeviceKind::Cpu => unreachable!(),
-    };
+    let adapter =
+        match device::resolve(DeviceChoice::Software).expect("software Vulkan adapter (install mesa-vulkan-drivers)") {
+            DeviceKind::Wgpu(a) => a,
+            DeviceKind::Cpu => unreachable!(),
+        };
     let info = adapter.get_info();
-    assert_eq!(
-        info.backend,
-        wgpu::Backend::Vulkan,
-        "software adapter must be Vulkan, got {info:?}"
-    );
+    assert_eq!(info.backend, wgpu::Backend::Vulkan, "software adapter must be Vulkan, got {info:?}");
     GpuBackend::new(&adapter).expect("open the software adapter")
 }
 
@@ -27,9 +22,7 @@ pub fn software() -> GpuBackend {
 /// software adapter: the same parity tests then run on real hardware.
 pub fn test_gpu() -> GpuBackend {
     if std::env::var("ROCP_TEST_DEVICE").as_deref() == Ok("gpu") {
-        match device::resolve(DeviceChoice::Gpu)
-            .expect("ROCP_TEST_DEVICE=gpu needs a hardware adapter")
-        {
+        match device::resolve(DeviceChoice::Gpu).expect("ROCP_TEST_DEVICE=gpu needs a hardware adapter") {
             DeviceKind::Wgpu(a) => GpuBackend::new(&a).expect("open the hardware adapter"),
             DeviceKind::Cpu => unreachable!(),
         }
@@ -53,15 +46,9 @@ pub struct Rng(u64);
 
 impl Rng {
     pub fn fresh(tag: &str) -> Rng {
-        let seed = std::env::var("ROCP_TEST_SEED")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or_else(|| {
-                std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .unwrap()
-                    .as_nanos() as u64
-            });
+        let seed = std::env::var("ROCP_TEST_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| {
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64
+        });
         eprintln!("[{tag}] ROCP_TEST_SEED={seed}");
         Rng(seed)
     }

@@ -8,8 +8,8 @@
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 use super::{
-    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm,
-    GemmGeometry, Scalar, TensorView, Unary,
+    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, Scalar,
+    TensorView, Unary,
 };
 
 /// A view into host memory.
@@ -28,31 +28,13 @@ impl<T: Scalar> TensorView for CpuTensor<T> {
         self.offset
     }
     fn reshape(&self, shape: &[usize]) -> Self {
-        assert_eq!(
-            shape.iter().product::<usize>(),
-            self.len(),
-            "reshape {:?} -> {shape:?}",
-            self.shape
-        );
-        CpuTensor {
-            data: self.data.clone(),
-            offset: self.offset,
-            shape: shape.to_vec(),
-        }
+        assert_eq!(shape.iter().product::<usize>(), self.len(), "reshape {:?} -> {shape:?}", self.shape);
+        CpuTensor { data: self.data.clone(), offset: self.offset, shape: shape.to_vec() }
     }
     fn sub(&self, start: usize, shape: &[usize]) -> Self {
         let n: usize = shape.iter().product();
-        assert!(
-            start + n <= self.len(),
-            "sub view [{start}, {}) outside {:?}",
-            start + n,
-            self.shape
-        );
-        CpuTensor {
-            data: self.data.clone(),
-            offset: self.offset + start,
-            shape: shape.to_vec(),
-        }
+        assert!(start + n <= self.len(), "sub view [{start}, {}) outside {:?}", start + n, self.shape);
+        CpuTensor { data: self.data.clone(), offset: self.offset + start, shape: shape.to_vec() }
     }
     fn same_storage(&self, other: &Self) -> bool {
         Arc::ptr_eq(&self.data, &other.data)
@@ -64,24 +46,17 @@ impl<T: Scalar> CpuTensor<T> {
         self.offset..self.offset + self.len()
     }
     fn r(&self) -> RwLockReadGuard<'_, Vec<T>> {
-        self.data
-            .try_read()
-            .expect("tensor is being written by the same op (aliasing)")
+        self.data.try_read().expect("tensor is being written by the same op (aliasing)")
     }
     fn w(&self) -> RwLockWriteGuard<'_, Vec<T>> {
-        self.data
-            .try_write()
-            .expect("tensor is being read by the same op (aliasing)")
+        self.data.try_write().expect("tensor is being read by the same op (aliasing)")
     }
 }
 
 /// Panics with a clear message when an op's output aliases one of its inputs.
 fn no_alias<T: Scalar>(op: &str, out: &CpuTensor<T>, inputs: &[&CpuTensor<T>]) {
     for i in inputs {
-        assert!(
-            !out.same_storage(i),
-            "{op}: the output shares storage with an input"
-        );
+        assert!(!out.same_storage(i), "{op}: the output shares storage with an input");
     }
 }
 
@@ -92,9 +67,10 @@ pub struct CpuBackend<T: Scalar = f32> {
 
 impl<T: Scalar> CpuBackend<T> {
     pub fn new() -> Self {
-        CpuBackend {
-            _t: std::marker::PhantomData,
-        }
+        CpuBackend { _t: std::marker::PhantomData }
+    }
+    pub fn describe_static(&self) -> String {
+        format!("cpu ({}, {} threads for matrix products)", T::NAME, gemm_threads())
     }
 }
 
@@ -111,44 +87,21 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     type Tensor = CpuTensor<T>;
 
     fn describe(&self) -> String {
-        format!(
-            "cpu ({}, {} threads for matrix products)",
-            T::NAME,
-            gemm_threads()
-        )
+        self.describe_static()
     }
 
     fn zeros(&self, shape: &[usize]) -> CpuTensor<T> {
         let n = shape.iter().product();
-        CpuTensor {
-            data: Arc::new(RwLock::new(vec![T::ZERO; n])),
-            offset: 0,
-            shape: shape.to_vec(),
-        }
+        CpuTensor { data: Arc::new(RwLock::new(vec![T::ZERO; n])), offset: 0, shape: shape.to_vec() }
     }
 
     fn from_host(&self, data: &[T], shape: &[usize]) -> CpuTensor<T> {
-        assert_eq!(
-            data.len(),
-            shape.iter().product::<usize>(),
-            "from_host: {} values for shape {shape:?}",
-            data.len()
-        );
-        CpuTensor {
-            data: Arc::new(RwLock::new(data.to_vec())),
-            offset: 0,
-            shape: shape.to_vec(),
-        }
+        assert_eq!(data.len(), shape.iter().product::<usize>(), "from_host: {} values for shape {shape:?}", data.len());
+        CpuTensor { data: Arc::new(RwLock::new(data.to_vec())), offset: 0, shape: shape.to_vec() }
     }
 
     fn write(&self, t: &CpuTensor<T>, data: &[T]) {
-        assert_eq!(
-            data.len(),
-            t.len(),
-            "write: {} values into {:?}",
-            data.len(),
-            t.shape
-        );
+        assert_eq!(data.len(), t.len(), "write: {} values into {:?}", data.len(), t.shape);
         let r = t.range();
         t.w()[r].copy_from_slice(data);
     }
@@ -165,26 +118,13 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn copy(&self, src: &CpuTensor<T>, dst: &CpuTensor<T>) {
-        assert_eq!(
-            src.len(),
-            dst.len(),
-            "copy: {:?} -> {:?}",
-            src.shape,
-            dst.shape
-        );
+        assert_eq!(src.len(), dst.len(), "copy: {:?} -> {:?}", src.shape, dst.shape);
         no_alias("copy", dst, &[src]);
         let s = src.r();
         dst.w()[dst.range()].copy_from_slice(&s[src.range()]);
     }
 
-    fn gemm(
-        &self,
-        a: &CpuTensor<T>,
-        b: &CpuTensor<T>,
-        bias: Option<&CpuTensor<T>>,
-        out: &CpuTensor<T>,
-        g: Gemm,
-    ) {
+    fn gemm(&self, a: &CpuTensor<T>, b: &CpuTensor<T>, bias: Option<&CpuTensor<T>>, out: &CpuTensor<T>, g: Gemm) {
         let geo = GemmGeometry::new(&a.shape, &b.shape, bias.map(|t| t.shape()), &out.shape, &g);
         no_alias("gemm", out, &[a, b]);
         if let Some(bias) = bias {
@@ -243,13 +183,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn unary(&self, op: Unary, x: &CpuTensor<T>, out: &CpuTensor<T>) {
-        assert_eq!(
-            x.len(),
-            out.len(),
-            "unary {op:?}: {:?} -> {:?}",
-            x.shape,
-            out.shape
-        );
+        assert_eq!(x.len(), out.len(), "unary {op:?}: {:?} -> {:?}", x.shape, out.shape);
         no_alias("unary", out, &[x]);
         let xd = x.r();
         let mut od = out.w();
@@ -329,9 +263,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 match &maskv {
                     Some(mv) => {
                         let w = mv[r].to_f64();
-                        acc.iter_mut()
-                            .zip(row)
-                            .for_each(|(s, &v)| *s += w * v.to_f64())
+                        acc.iter_mut().zip(row).for_each(|(s, &v)| *s += w * v.to_f64())
                     }
                     None => acc.iter_mut().zip(row).for_each(|(s, &v)| *s += v.to_f64()),
                 }
@@ -344,14 +276,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         }
     }
 
-    fn copy_cols(
-        &self,
-        src: &CpuTensor<T>,
-        src_col: usize,
-        dst: &CpuTensor<T>,
-        dst_col: usize,
-        ncols: usize,
-    ) {
+    fn copy_cols(&self, src: &CpuTensor<T>, src_col: usize, dst: &CpuTensor<T>, dst_col: usize, ncols: usize) {
         let (rows, sc, dc) = copy_cols_geometry(&src.shape, src_col, &dst.shape, dst_col, ncols);
         no_alias("copy_cols", dst, &[src]);
         let s = src.r();
@@ -366,40 +291,21 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     fn gather_rows(&self, src: &CpuTensor<T>, idx: &[u32], out: &CpuTensor<T>) {
         let c = *src.shape.last().unwrap();
         let rows = src.len() / c;
-        assert_eq!(
-            out.len(),
-            idx.len() * c,
-            "gather_rows: out {:?} for {} indices of width {c}",
-            out.shape,
-            idx.len()
-        );
+        assert_eq!(out.len(), idx.len() * c, "gather_rows: out {:?} for {} indices of width {c}", out.shape, idx.len());
         no_alias("gather_rows", out, &[src]);
         let s = src.r();
         let mut d = out.w();
         for (i, &j) in idx.iter().enumerate() {
-            assert!(
-                (j as usize) < rows,
-                "gather_rows: index {j} out of {rows} rows"
-            );
+            assert!((j as usize) < rows, "gather_rows: index {j} out of {rows} rows");
             let si = src.offset + j as usize * c;
             let di = out.offset + i * c;
             d[di..di + c].copy_from_slice(&s[si..si + c]);
         }
     }
 
-    fn adam(
-        &self,
-        params: &CpuTensor<T>,
-        grads: &CpuTensor<T>,
-        m: &CpuTensor<T>,
-        v: &CpuTensor<T>,
-        st: AdamStep,
-    ) {
+    fn adam(&self, params: &CpuTensor<T>, grads: &CpuTensor<T>, m: &CpuTensor<T>, v: &CpuTensor<T>, st: AdamStep) {
         let n = params.len();
-        assert!(
-            grads.len() == n && m.len() == n && v.len() == n,
-            "adam: lengths differ"
-        );
+        assert!(grads.len() == n && m.len() == n && v.len() == n, "adam: lengths differ");
         no_alias("adam", params, &[grads, m, v]);
         no_alias("adam", m, &[grads, v]);
         no_alias("adam", v, &[grads]);
@@ -439,9 +345,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         assert_eq!(out.len(), 1, "sum_squares: out must have one element");
         no_alias("sum_squares", out, &[x]);
         // Accumulated in f64: the f32 executor should not lose digits on long parameter vectors.
-        let s = x.r()[x.range()]
-            .iter()
-            .fold(0.0f64, |s, &v| s + v.to_f64() * v.to_f64());
+        let s = x.r()[x.range()].iter().fold(0.0f64, |s, &v| s + v.to_f64() * v.to_f64());
         out.w()[out.offset] = T::from_f64(s);
     }
 
@@ -450,11 +354,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let norm = sumsq.r()[sumsq.offset].sqrt();
         let maxn = T::from_f64(max_norm as f64);
         // NaN norm gives a NaN scale, so a diverged gradient stays visible.
-        let scale = if norm > maxn || norm.is_nan() {
-            maxn / norm
-        } else {
-            T::ONE
-        };
+        let scale = if norm > maxn || norm.is_nan() { maxn / norm } else { T::ONE };
         let r = g.range();
         g.w()[r].iter_mut().for_each(|x| *x = *x * scale);
     }
@@ -490,9 +390,5 @@ pub fn gemm_threads() -> usize {
     std::env::var("MATMUL_NUM_THREADS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        })
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }

@@ -23,32 +23,12 @@ fn key(entry: &'static str) -> super::KernelKey {
 }
 
 pub(super) fn fill(be: &GpuBackend, t: &GpuTensor, value: f32) {
-    let p = Params {
-        n: t.len() as u32,
-        op: 0,
-        x_off: 0,
-        y_off: 0,
-        o_off: t.off(),
-        scalar: value,
-        pad0: 0,
-        pad1: 0,
-    };
-    be.dispatch(
-        key("fill"),
-        &[&be.dummy, &be.dummy, t],
-        &p,
-        be.grid_1d(t.len(), WG),
-    );
+    let p = Params { n: t.len() as u32, op: 0, x_off: 0, y_off: 0, o_off: t.off(), scalar: value, pad0: 0, pad1: 0 };
+    be.dispatch(key("fill"), &[&be.dummy, &be.dummy, t], &p, be.grid_1d(t.len(), WG));
 }
 
 pub(super) fn unary(be: &GpuBackend, op: Unary, x: &GpuTensor, out: &GpuTensor) {
-    assert_eq!(
-        x.len(),
-        out.len(),
-        "unary {op:?}: {:?} -> {:?}",
-        x.shape(),
-        out.shape()
-    );
+    assert_eq!(x.len(), out.len(), "unary {op:?}: {:?} -> {:?}", x.shape(), out.shape());
     no_alias("unary", out, &[x]);
     let (code, scalar) = match op {
         Unary::Relu => (0, 0.0),
@@ -56,22 +36,9 @@ pub(super) fn unary(be: &GpuBackend, op: Unary, x: &GpuTensor, out: &GpuTensor) 
         Unary::Sigmoid => (2, 0.0),
         Unary::Scale(s) => (3, s),
     };
-    let p = Params {
-        n: x.len() as u32,
-        op: code,
-        x_off: x.off(),
-        y_off: 0,
-        o_off: out.off(),
-        scalar,
-        pad0: 0,
-        pad1: 0,
-    };
-    be.dispatch(
-        key("unary"),
-        &[x, &be.dummy, out],
-        &p,
-        be.grid_1d(x.len(), WG),
-    );
+    let p =
+        Params { n: x.len() as u32, op: code, x_off: x.off(), y_off: 0, o_off: out.off(), scalar, pad0: 0, pad1: 0 };
+    be.dispatch(key("unary"), &[x, &be.dummy, out], &p, be.grid_1d(x.len(), WG));
 }
 
 pub(super) fn binary(be: &GpuBackend, op: Binary, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor) {

@@ -57,21 +57,8 @@ fn reg_workgroup(m: usize) -> (u32, u32) {
     }
 }
 
-pub(super) fn gemm(
-    be: &GpuBackend,
-    a: &GpuTensor,
-    b: &GpuTensor,
-    bias: Option<&GpuTensor>,
-    out: &GpuTensor,
-    g: Gemm,
-) {
-    let geo = GemmGeometry::new(
-        a.shape(),
-        b.shape(),
-        bias.map(|t| t.shape()),
-        out.shape(),
-        &g,
-    );
+pub(super) fn gemm(be: &GpuBackend, a: &GpuTensor, b: &GpuTensor, bias: Option<&GpuTensor>, out: &GpuTensor, g: Gemm) {
+    let geo = GemmGeometry::new(a.shape(), b.shape(), bias.map(|t| t.shape()), out.shape(), &g);
     no_alias("gemm", out, &[a, b]);
     if let Some(bias) = bias {
         no_alias("gemm", out, &[bias]);

@@ -39,24 +39,13 @@ pub(super) fn copy_cols(
         pad1: 0,
     };
     let key = GpuBackend::kernel_key("indexing.wgsl", "copy_cols", 2, 1);
-    be.dispatch(
-        key,
-        &[src, &be.dummy, dst],
-        &p,
-        be.grid_1d(rows * ncols, WG),
-    );
+    be.dispatch(key, &[src, &be.dummy, dst], &p, be.grid_1d(rows * ncols, WG));
 }
 
 pub(super) fn gather_rows(be: &GpuBackend, src: &GpuTensor, idx: &[u32], out: &GpuTensor) {
     let c = *src.shape().last().expect("gather_rows: scalar src");
     let rows = src.len() / c;
-    assert_eq!(
-        out.len(),
-        idx.len() * c,
-        "gather_rows: out {:?} for {} indices of width {c}",
-        out.shape(),
-        idx.len()
-    );
+    assert_eq!(out.len(), idx.len() * c, "gather_rows: out {:?} for {} indices of width {c}", out.shape(), idx.len());
     no_alias("gather_rows", out, &[src]);
     if let Some(&j) = idx.iter().find(|&&j| j as usize >= rows) {
         panic!("gather_rows: index {j} out of {rows} rows");
@@ -66,8 +55,7 @@ pub(super) fn gather_rows(be: &GpuBackend, src: &GpuTensor, idx: &[u32], out: &G
     }
     let idx_t = be.zeros(&[idx.len()]);
     be.submit_pending(None);
-    be.queue
-        .write_buffer(&idx_t.buf.buffer, 0, bytemuck::cast_slice(idx));
+    be.queue.write_buffer(&idx_t.buf.buffer, 0, bytemuck::cast_slice(idx));
     let p = Params {
         rows: idx.len() as u32,
         ncols: c as u32,

@@ -36,14 +36,8 @@ pub use gemm::GemmVariant;
 /// All WGSL sources, by file name, for validation tests and the pipeline cache.
 pub const SHADERS: &[(&str, &str)] = &[
     ("gemm.wgsl", include_str!("../../../shaders/gemm.wgsl")),
-    (
-        "elementwise.wgsl",
-        include_str!("../../../shaders/elementwise.wgsl"),
-    ),
-    (
-        "indexing.wgsl",
-        include_str!("../../../shaders/indexing.wgsl"),
-    ),
+    ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
+    ("indexing.wgsl", include_str!("../../../shaders/indexing.wgsl")),
     ("reduce.wgsl", include_str!("../../../shaders/reduce.wgsl")),
     ("optim.wgsl", include_str!("../../../shaders/optim.wgsl")),
     ("random.wgsl", include_str!("../../../shaders/random.wgsl")),
@@ -75,31 +69,13 @@ impl TensorView for GpuTensor {
         self.offset
     }
     fn reshape(&self, shape: &[usize]) -> Self {
-        assert_eq!(
-            shape.iter().product::<usize>(),
-            self.len(),
-            "reshape {:?} -> {shape:?}",
-            self.shape
-        );
-        GpuTensor {
-            buf: self.buf.clone(),
-            offset: self.offset,
-            shape: shape.to_vec(),
-        }
+        assert_eq!(shape.iter().product::<usize>(), self.len(), "reshape {:?} -> {shape:?}", self.shape);
+        GpuTensor { buf: self.buf.clone(), offset: self.offset, shape: shape.to_vec() }
     }
     fn sub(&self, start: usize, shape: &[usize]) -> Self {
         let n: usize = shape.iter().product();
-        assert!(
-            start + n <= self.len(),
-            "sub view [{start}, {}) outside {:?}",
-            start + n,
-            self.shape
-        );
-        GpuTensor {
-            buf: self.buf.clone(),
-            offset: self.offset + start,
-            shape: shape.to_vec(),
-        }
+        assert!(start + n <= self.len(), "sub view [{start}, {}) outside {:?}", start + n, self.shape);
+        GpuTensor { buf: self.buf.clone(), offset: self.offset + start, shape: shape.to_vec() }
     }
     fn same_storage(&self, other: &Self) -> bool {
         self.buf.id == other.buf.id
@@ -114,10 +90,7 @@ impl GpuTensor {
 
 fn no_alias(op: &str, out: &GpuTensor, inputs: &[&GpuTensor]) {
     for i in inputs {
-        assert!(
-            !out.same_storage(i),
-            "{op}: the output shares storage with an input"
-        );
+        assert!(!out.same_storage(i), "{op}: the output shares storage with an input");
     }
 }
 
@@ -139,19 +112,8 @@ struct Kernel {
 }
 
 enum Cmd {
-    Dispatch {
-        pipeline: wgpu::ComputePipeline,
-        bind_group: wgpu::BindGroup,
-        imm: Vec<u8>,
-        groups: [u32; 3],
-    },
-    Copy {
-        src: Arc<GpuBuf>,
-        src_off: u64,
-        dst: Arc<GpuBuf>,
-        dst_off: u64,
-        bytes: u64,
-    },
+    Dispatch { pipeline: wgpu::ComputePipeline, bind_group: wgpu::BindGroup, imm: Vec<u8>, groups: [u32; 3] },
+    Copy { src: Arc<GpuBuf>, src_off: u64, dst: Arc<GpuBuf>, dst_off: u64, bytes: u64 },
 }
 
 pub struct GpuBackend {
@@ -177,7 +139,10 @@ impl GpuBackend {
         let info = adapter.get_info();
         let features = adapter.features();
         if !features.contains(wgpu::Features::IMMEDIATES) {
-            bail!("adapter {} lacks push constants (wgpu feature IMMEDIATES), which rocp-gpu's kernels need", describe_adapter(&info));
+            bail!(
+                "adapter {} lacks push constants (wgpu feature IMMEDIATES), which rocp-gpu's kernels need",
+                describe_adapter(&info)
+            );
         }
         let limits = adapter.limits();
         if limits.max_immediate_size < MAX_IMMEDIATES {
@@ -194,26 +159,18 @@ impl GpuBackend {
             ..Default::default()
         }))
         .map_err(|e| anyhow!("could not open {}: {e}", describe_adapter(&info)))?;
-        let gemm_variant =
-            GemmVariant::from_env()?.unwrap_or(if info.device_type == wgpu::DeviceType::Cpu {
-                GemmVariant::Reg
-            } else {
-                GemmVariant::Tiled
-            });
+        let gemm_variant = GemmVariant::from_env()?.unwrap_or(if info.device_type == wgpu::DeviceType::Cpu {
+            GemmVariant::Reg
+        } else {
+            GemmVariant::Tiled
+        });
         let dummy_buf = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dummy"),
             size: 16,
             usage: wgpu::BufferUsages::STORAGE,
             mapped_at_creation: false,
         });
-        let dummy = GpuTensor {
-            buf: Arc::new(GpuBuf {
-                buffer: dummy_buf,
-                id: 0,
-            }),
-            offset: 0,
-            shape: vec![4],
-        };
+        let dummy = GpuTensor { buf: Arc::new(GpuBuf { buffer: dummy_buf, id: 0 }), offset: 0, shape: vec![4] };
         Ok(GpuBackend {
             dummy,
             device,
@@ -269,107 +226,64 @@ impl GpuBackend {
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: None,
             size: bytes,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        Arc::new(GpuBuf {
-            buffer,
-            id: self.new_id(),
-        })
+        Arc::new(GpuBuf { buffer, id: self.new_id() })
     }
 
     fn kernel_key(file: &'static str, entry: &'static str, reads: u8, writes: u8) -> KernelKey {
-        KernelKey {
-            file,
-            entry,
-            reads,
-            writes,
-            constants: Vec::new(),
-        }
+        KernelKey { file, entry, reads, writes, constants: Vec::new() }
     }
 
     fn kernel(&self, key: KernelKey) -> Arc<Kernel> {
         if let Some(k) = self.kernels.borrow().get(&key) {
             return k.clone();
         }
-        let src = SHADERS
-            .iter()
-            .find(|(f, _)| *f == key.file)
-            .map(|(_, s)| *s)
-            .expect("known shader");
-        let module = self
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(key.file),
-                source: wgpu::ShaderSource::Wgsl(src.into()),
-            });
+        let src = SHADERS.iter().find(|(f, _)| *f == key.file).map(|(_, s)| *s).expect("known shader");
+        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(key.file),
+            source: wgpu::ShaderSource::Wgsl(src.into()),
+        });
         let entries: Vec<wgpu::BindGroupLayoutEntry> = (0..(key.reads + key.writes) as u32)
             .map(|i| wgpu::BindGroupLayoutEntry {
                 binding: i,
                 visibility: wgpu::ShaderStages::COMPUTE,
                 ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage {
-                        read_only: i < key.reads as u32,
-                    },
+                    ty: wgpu::BufferBindingType::Storage { read_only: i < key.reads as u32 },
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
                 count: None,
             })
             .collect();
-        let layout = self
-            .device
-            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: None,
-                entries: &entries,
-            });
-        let pl = self
-            .device
-            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: None,
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: MAX_IMMEDIATES,
-            });
-        let constants: Vec<(&str, f64)> =
-            key.constants.iter().map(|(n, v)| (*n, *v as f64)).collect();
-        let pipeline = self
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(key.entry),
-                layout: Some(&pl),
-                module: &module,
-                entry_point: Some(key.entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants: &constants,
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: None,
-            });
-        let k = Arc::new(Kernel {
-            pipeline,
-            layout,
-            id: self.new_id(),
+        let layout =
+            self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: None, entries: &entries });
+        let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: None,
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: MAX_IMMEDIATES,
         });
+        let constants: Vec<(&str, f64)> = key.constants.iter().map(|(n, v)| (*n, *v as f64)).collect();
+        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(key.entry),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some(key.entry),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &constants,
+                zero_initialize_workgroup_memory: false,
+            },
+            cache: None,
+        });
+        let k = Arc::new(Kernel { pipeline, layout, id: self.new_id() });
         self.kernels.borrow_mut().insert(key, k.clone());
         k
     }
 
     /// Record one dispatch of `key` over `groups` workgroups with `bufs` bound in order.
-    fn dispatch<P: bytemuck::Pod>(
-        &self,
-        key: KernelKey,
-        bufs: &[&GpuTensor],
-        params: &P,
-        groups: [u32; 3],
-    ) {
-        assert_eq!(
-            bufs.len(),
-            (key.reads + key.writes) as usize,
-            "binding count of {}",
-            key.entry
-        );
+    fn dispatch<P: bytemuck::Pod>(&self, key: KernelKey, bufs: &[&GpuTensor], params: &P, groups: [u32; 3]) {
+        assert_eq!(bufs.len(), (key.reads + key.writes) as usize, "binding count of {}", key.entry);
         if groups.iter().any(|&g| g == 0) {
             return;
         }
@@ -407,17 +321,9 @@ impl GpuBackend {
                 .clone()
         };
         let mut imm = bytemuck::bytes_of(params).to_vec();
-        assert!(
-            imm.len() as u32 <= MAX_IMMEDIATES,
-            "kernel parameters exceed {MAX_IMMEDIATES} bytes"
-        );
+        assert!(imm.len() as u32 <= MAX_IMMEDIATES, "kernel parameters exceed {MAX_IMMEDIATES} bytes");
         imm.resize(imm.len().div_ceil(4) * 4, 0);
-        self.pending.borrow_mut().push(Cmd::Dispatch {
-            pipeline: k.pipeline.clone(),
-            bind_group,
-            imm,
-            groups,
-        });
+        self.pending.borrow_mut().push(Cmd::Dispatch { pipeline: k.pipeline.clone(), bind_group, imm, groups });
         self.dispatches.set(self.dispatches.get() + 1);
     }
 
@@ -438,35 +344,18 @@ impl GpuBackend {
         if cmds.is_empty() && extra.is_none() {
             return;
         }
-        let mut enc = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         let mut i = 0;
         while i < cmds.len() {
-            if let Cmd::Copy {
-                src,
-                src_off,
-                dst,
-                dst_off,
-                bytes,
-            } = &cmds[i]
-            {
+            if let Cmd::Copy { src, src_off, dst, dst_off, bytes } = &cmds[i] {
                 enc.copy_buffer_to_buffer(&src.buffer, *src_off, &dst.buffer, *dst_off, *bytes);
                 i += 1;
                 continue;
             }
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: None,
-                timestamp_writes: None,
-            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
             while i < cmds.len() {
                 match &cmds[i] {
-                    Cmd::Dispatch {
-                        pipeline,
-                        bind_group,
-                        imm,
-                        groups,
-                    } => {
+                    Cmd::Dispatch { pipeline, bind_group, imm, groups } => {
                         pass.set_pipeline(pipeline);
                         pass.set_bind_group(0, bind_group, &[]);
                         pass.set_immediates(0, imm);
@@ -496,54 +385,31 @@ impl Backend for GpuBackend {
     type Tensor = GpuTensor;
 
     fn describe(&self) -> String {
-        format!(
-            "wgpu {} [gemm kernel: {:?}]",
-            describe_adapter(&self.info),
-            self.gemm_variant
-        )
+        format!("wgpu {} [gemm kernel: {:?}]", describe_adapter(&self.info), self.gemm_variant)
     }
 
     fn zeros(&self, shape: &[usize]) -> GpuTensor {
         let n: usize = shape.iter().product();
         // New buffers are zero-initialised by wgpu.
-        GpuTensor {
-            buf: self.alloc(n),
-            offset: 0,
-            shape: shape.to_vec(),
-        }
+        GpuTensor { buf: self.alloc(n), offset: 0, shape: shape.to_vec() }
     }
 
     fn from_host(&self, data: &[f32], shape: &[usize]) -> GpuTensor {
-        assert_eq!(
-            data.len(),
-            shape.iter().product::<usize>(),
-            "from_host: {} values for shape {shape:?}",
-            data.len()
-        );
+        assert_eq!(data.len(), shape.iter().product::<usize>(), "from_host: {} values for shape {shape:?}", data.len());
         let t = self.zeros(shape);
         self.write(&t, data);
         t
     }
 
     fn write(&self, t: &GpuTensor, data: &[f32]) {
-        assert_eq!(
-            data.len(),
-            t.len(),
-            "write: {} values into {:?}",
-            data.len(),
-            t.shape
-        );
+        assert_eq!(data.len(), t.len(), "write: {} values into {:?}", data.len(), t.shape);
         if data.is_empty() {
             return;
         }
         // queue.write_buffer lands before the *next* submission, so earlier recorded work that
         // may read this buffer must be submitted first to keep program order.
         self.submit_pending(None);
-        self.queue.write_buffer(
-            &t.buf.buffer,
-            (t.offset * 4) as u64,
-            bytemuck::cast_slice(data),
-        );
+        self.queue.write_buffer(&t.buf.buffer, (t.offset * 4) as u64, bytemuck::cast_slice(data));
     }
 
     fn read(&self, t: &GpuTensor) -> Vec<f32> {
@@ -557,23 +423,14 @@ impl Backend for GpuBackend {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        self.submit_pending(Some((
-            &t.buf.buffer,
-            &staging,
-            (t.offset * 4) as u64,
-            bytes,
-        )));
+        self.submit_pending(Some((&t.buf.buffer, &staging, (t.offset * 4) as u64, bytes)));
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .expect("device poll failed (device lost?)");
-        rx.recv()
-            .expect("map callback")
-            .expect("mapping the readback buffer failed");
+        self.device.poll(wgpu::PollType::wait_indefinitely()).expect("device poll failed (device lost?)");
+        rx.recv().expect("map callback").expect("mapping the readback buffer failed");
         let out = {
             let view = slice.get_mapped_range().expect("readback buffer is mapped");
             bytemuck::cast_slice::<u8, f32>(&view).to_vec()
@@ -591,13 +448,7 @@ impl Backend for GpuBackend {
     }
 
     fn copy(&self, src: &GpuTensor, dst: &GpuTensor) {
-        assert_eq!(
-            src.len(),
-            dst.len(),
-            "copy: {:?} -> {:?}",
-            src.shape,
-            dst.shape
-        );
+        assert_eq!(src.len(), dst.len(), "copy: {:?} -> {:?}", src.shape, dst.shape);
         no_alias("copy", dst, &[src]);
         if src.is_empty() {
             return;
@@ -611,14 +462,7 @@ impl Backend for GpuBackend {
         });
     }
 
-    fn gemm(
-        &self,
-        a: &GpuTensor,
-        b: &GpuTensor,
-        bias: Option<&GpuTensor>,
-        out: &GpuTensor,
-        g: Gemm,
-    ) {
+    fn gemm(&self, a: &GpuTensor, b: &GpuTensor, bias: Option<&GpuTensor>, out: &GpuTensor, g: Gemm) {
         gemm::gemm(self, a, b, bias, out, g);
     }
 
@@ -630,25 +474,11 @@ impl Backend for GpuBackend {
         elementwise::binary(self, op, a, b, out);
     }
 
-    fn sum_rows(
-        &self,
-        x: &GpuTensor,
-        mask: Option<&GpuTensor>,
-        out: &GpuTensor,
-        mean: bool,
-        accumulate: bool,
-    ) {
+    fn sum_rows(&self, x: &GpuTensor, mask: Option<&GpuTensor>, out: &GpuTensor, mean: bool, accumulate: bool) {
         reduce::sum_rows(self, x, mask, out, mean, accumulate);
     }
 
-    fn copy_cols(
-        &self,
-        src: &GpuTensor,
-        src_col: usize,
-        dst: &GpuTensor,
-        dst_col: usize,
-        ncols: usize,
-    ) {
+    fn copy_cols(&self, src: &GpuTensor, src_col: usize, dst: &GpuTensor, dst_col: usize, ncols: usize) {
         indexing::copy_cols(self, src, src_col, dst, dst_col, ncols);
     }
 
@@ -656,14 +486,7 @@ impl Backend for GpuBackend {
         indexing::gather_rows(self, src, idx, out);
     }
 
-    fn adam(
-        &self,
-        params: &GpuTensor,
-        grads: &GpuTensor,
-        m: &GpuTensor,
-        v: &GpuTensor,
-        step: AdamStep,
-    ) {
+    fn adam(&self, params: &GpuTensor, grads: &GpuTensor, m: &GpuTensor, v: &GpuTensor, step: AdamStep) {
         optim::adam(self, params, grads, m, v, step);
     }
 

@@ -39,19 +39,9 @@ fn params(n: usize) -> Params {
     }
 }
 
-pub(super) fn adam(
-    be: &GpuBackend,
-    prm: &GpuTensor,
-    grads: &GpuTensor,
-    m: &GpuTensor,
-    v: &GpuTensor,
-    st: AdamStep,
-) {
+pub(super) fn adam(be: &GpuBackend, prm: &GpuTensor, grads: &GpuTensor, m: &GpuTensor, v: &GpuTensor, st: AdamStep) {
     let n = prm.len();
-    assert!(
-        grads.len() == n && m.len() == n && v.len() == n,
-        "adam: lengths differ"
-    );
+    assert!(grads.len() == n && m.len() == n && v.len() == n, "adam: lengths differ");
     no_alias("adam", prm, &[grads, m, v]);
     no_alias("adam", m, &[grads, v]);
     no_alias("adam", v, &[grads]);
@@ -75,24 +65,14 @@ pub(super) fn adam(
 pub(super) fn polyak(be: &GpuBackend, target: &GpuTensor, source: &GpuTensor, rho: f32) {
     assert_eq!(target.len(), source.len(), "polyak: lengths differ");
     no_alias("polyak", target, &[source]);
-    let p = Params {
-        in_off: source.off(),
-        p_off: target.off(),
-        a: rho,
-        ..params(target.len())
-    };
+    let p = Params { in_off: source.off(), p_off: target.off(), a: rho, ..params(target.len()) };
     let key = GpuBackend::kernel_key("optim.wgsl", "polyak", 1, 1);
     be.dispatch(key, &[source, target], &p, be.grid_1d(target.len(), WG));
 }
 
 pub(super) fn clip_by_norm(be: &GpuBackend, g: &GpuTensor, sumsq: &GpuTensor, max_norm: f32) {
     no_alias("clip_by_norm", g, &[sumsq]);
-    let p = Params {
-        in_off: sumsq.off(),
-        p_off: g.off(),
-        a: max_norm,
-        ..params(g.len())
-    };
+    let p = Params { in_off: sumsq.off(), p_off: g.off(), a: max_norm, ..params(g.len()) };
     let key = GpuBackend::kernel_key("optim.wgsl", "clip_by_norm", 1, 1);
     be.dispatch(key, &[sumsq, g], &p, be.grid_1d(g.len(), WG));
 }

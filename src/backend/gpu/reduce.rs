@@ -42,12 +42,7 @@ pub(super) fn sum_rows(
         n: 0,
     };
     let key = GpuBackend::kernel_key("reduce.wgsl", "sum_rows", 2, 1);
-    be.dispatch(
-        key,
-        &[x, mask.unwrap_or(&be.dummy), out],
-        &p,
-        [c.div_ceil(WG as usize) as u32, m as u32, 1],
-    );
+    be.dispatch(key, &[x, mask.unwrap_or(&be.dummy), out], &p, [c.div_ceil(WG as usize) as u32, m as u32, 1]);
 }
 
 pub(super) fn sum_squares(be: &GpuBackend, x: &GpuTensor, out: &GpuTensor) {

@@ -1,0 +1,36 @@
+//! `rocp-gpu bench ...`: timing with medians over repeated runs, every backend in one process
+//! so ratios compare like with like.
+
+pub mod kernels;
+
+use std::time::Instant;
+
+/// Median of `samples` timings (seconds per call) of `f`, each sample calling it enough times
+/// to last about `target_s`. `sync` waits for queued work (GPU) and is part of the timing.
+pub fn median_time(mut f: impl FnMut(), mut sync: impl FnMut(), samples: usize, target_s: f64) -> f64 {
+    // warm-up (pipeline compilation, first allocation) and calibration
+    f();
+    sync();
+    let t0 = Instant::now();
+    f();
+    sync();
+    let once = t0.elapsed().as_secs_f64().max(1e-7);
+    let reps = ((target_s / once).floor() as usize).clamp(1, 10_000);
+    let mut times: Vec<f64> = (0..samples)
+        .map(|_| {
+            let t = Instant::now();
+            for _ in 0..reps {
+                f();
+            }
+            sync();
+            t.elapsed().as_secs_f64() / reps as f64
+        })
+        .collect();
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    times[times.len() / 2]
+}
+
+/// Nominal single-precision peak of the CPU we record benchmarks on (2 cores, AVX-512 with one
+/// FMA unit per core at 2.6 GHz: 2 × 2.6e9 × 16 lanes × 2 flops). Used only for the "% of
+/// peak" column when the machine matches.
+pub const CI_MACHINE_PEAK_GFLOPS: f64 = 166.4;
