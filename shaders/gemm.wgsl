@@ -167,3 +167,135 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     }
     store_block(md, row_base + lid.y * 4u, col_base + lid.x * 4u, acc0, acc1, acc2, acc3);
 }
+
+// ---------------------------------------------------------------------------------------------
+// vec4 register kernels for the three layouts training uses (chosen by the host when strides,
+// offsets and sizes are multiples of 4; everything else takes gemm_reg). No workgroup memory.
+//   nn: A k-contiguous, B n-contiguous          (x · W for [in, out] weights; dX = dY · W)
+//   nt: A k-contiguous, B k-contiguous ([n, k])  (x · Wᵀ, PyTorch's Linear forward)
+//   tn: A m-contiguous ([k, m]), B n-contiguous  (dW = dYᵀ · X)
+// Same bindings as above, viewed as vec4 (each entry point uses one view only).
+
+@group(0) @binding(0) var<storage, read> A4: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> B4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn gemm_nn4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    // 4 rows x 8 columns per invocation
+    let col0 = gid.x * 8u;
+    let row0 = gid.y * 4u;
+    let md = gid.z;
+    if (col0 >= p.n || row0 >= p.m) {
+        return;
+    }
+    let ab = (p.a_off + md * p.a_ms) / 4u;
+    let bb = (p.b_off + md * p.b_ms) / 4u;
+    let ars = p.a_rs / 4u;
+    let brs = p.b_rs / 4u;
+    let r0 = ab + min(row0, p.m - 1u) * ars;
+    let r1 = ab + min(row0 + 1u, p.m - 1u) * ars;
+    let r2 = ab + min(row0 + 2u, p.m - 1u) * ars;
+    let r3 = ab + min(row0 + 3u, p.m - 1u) * ars;
+    let cq0 = col0 / 4u;
+    let cq1 = min(col0 + 4u, p.n - 4u) / 4u;
+    var a00 = vec4<f32>(0.0); var a01 = vec4<f32>(0.0);
+    var a10 = vec4<f32>(0.0); var a11 = vec4<f32>(0.0);
+    var a20 = vec4<f32>(0.0); var a21 = vec4<f32>(0.0);
+    var a30 = vec4<f32>(0.0); var a31 = vec4<f32>(0.0);
+    for (var kq = 0u; kq < p.k / 4u; kq = kq + 1u) {
+        let x0 = A4[r0 + kq];
+        let x1 = A4[r1 + kq];
+        let x2 = A4[r2 + kq];
+        let x3 = A4[r3 + kq];
+        for (var j = 0u; j < 4u; j = j + 1u) {
+            let brow = bb + (kq * 4u + j) * brs;
+            let b0 = B4[brow + cq0];
+            let b1 = B4[brow + cq1];
+            a00 = fma(vec4<f32>(x0[j]), b0, a00); a01 = fma(vec4<f32>(x0[j]), b1, a01);
+            a10 = fma(vec4<f32>(x1[j]), b0, a10); a11 = fma(vec4<f32>(x1[j]), b1, a11);
+            a20 = fma(vec4<f32>(x2[j]), b0, a20); a21 = fma(vec4<f32>(x2[j]), b1, a21);
+            a30 = fma(vec4<f32>(x3[j]), b0, a30); a31 = fma(vec4<f32>(x3[j]), b1, a31);
+        }
+    }
+    store_block(md, row0, col0, a00, a10, a20, a30);
+    if (col0 + 4u < p.n) {
+        store_block(md, row0, col0 + 4u, a01, a11, a21, a31);
+    }
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn gemm_nt4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    // 4 rows x 4 columns per invocation, dot products along k
+    let col0 = gid.x * 4u;
+    let row0 = gid.y * 4u;
+    let md = gid.z;
+    if (col0 >= p.n || row0 >= p.m) {
+        return;
+    }
+    let ab = (p.a_off + md * p.a_ms) / 4u;
+    let bb = (p.b_off + md * p.b_ms) / 4u;
+    let ars = p.a_rs / 4u;
+    let bcs = p.b_cs / 4u;
+    let r0 = ab + min(row0, p.m - 1u) * ars;
+    let r1 = ab + min(row0 + 1u, p.m - 1u) * ars;
+    let r2 = ab + min(row0 + 2u, p.m - 1u) * ars;
+    let r3 = ab + min(row0 + 3u, p.m - 1u) * ars;
+    let c0 = bb + min(col0, p.n - 1u) * bcs;
+    let c1 = bb + min(col0 + 1u, p.n - 1u) * bcs;
+    let c2 = bb + min(col0 + 2u, p.n - 1u) * bcs;
+    let c3 = bb + min(col0 + 3u, p.n - 1u) * bcs;
+    var s00 = vec4<f32>(0.0); var s01 = vec4<f32>(0.0); var s02 = vec4<f32>(0.0); var s03 = vec4<f32>(0.0);
+    var s10 = vec4<f32>(0.0); var s11 = vec4<f32>(0.0); var s12 = vec4<f32>(0.0); var s13 = vec4<f32>(0.0);
+    var s20 = vec4<f32>(0.0); var s21 = vec4<f32>(0.0); var s22 = vec4<f32>(0.0); var s23 = vec4<f32>(0.0);
+    var s30 = vec4<f32>(0.0); var s31 = vec4<f32>(0.0); var s32 = vec4<f32>(0.0); var s33 = vec4<f32>(0.0);
+    for (var kq = 0u; kq < p.k / 4u; kq = kq + 1u) {
+        let x0 = A4[r0 + kq]; let x1 = A4[r1 + kq]; let x2 = A4[r2 + kq]; let x3 = A4[r3 + kq];
+        let w0 = B4[c0 + kq]; let w1 = B4[c1 + kq]; let w2 = B4[c2 + kq]; let w3 = B4[c3 + kq];
+        s00 = fma(x0, w0, s00); s01 = fma(x0, w1, s01); s02 = fma(x0, w2, s02); s03 = fma(x0, w3, s03);
+        s10 = fma(x1, w0, s10); s11 = fma(x1, w1, s11); s12 = fma(x1, w2, s12); s13 = fma(x1, w3, s13);
+        s20 = fma(x2, w0, s20); s21 = fma(x2, w1, s21); s22 = fma(x2, w2, s22); s23 = fma(x2, w3, s23);
+        s30 = fma(x3, w0, s30); s31 = fma(x3, w1, s31); s32 = fma(x3, w2, s32); s33 = fma(x3, w3, s33);
+    }
+    let one = vec4<f32>(1.0);
+    store_block(md, row0, col0,
+        vec4<f32>(dot(s00, one), dot(s01, one), dot(s02, one), dot(s03, one)),
+        vec4<f32>(dot(s10, one), dot(s11, one), dot(s12, one), dot(s13, one)),
+        vec4<f32>(dot(s20, one), dot(s21, one), dot(s22, one), dot(s23, one)),
+        vec4<f32>(dot(s30, one), dot(s31, one), dot(s32, one), dot(s33, one)));
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn gemm_tn4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    // 4 rows x 8 columns per invocation, outer products along k
+    let col0 = gid.x * 8u;
+    let row0 = gid.y * 4u;
+    let md = gid.z;
+    if (col0 >= p.n || row0 >= p.m) {
+        return;
+    }
+    let ab = (p.a_off + md * p.a_ms) / 4u;
+    let bb = (p.b_off + md * p.b_ms) / 4u;
+    let acs = p.a_cs / 4u;
+    let brs = p.b_rs / 4u;
+    let rq = row0 / 4u;
+    let cq0 = col0 / 4u;
+    let cq1 = min(col0 + 4u, p.n - 4u) / 4u;
+    var a00 = vec4<f32>(0.0); var a01 = vec4<f32>(0.0);
+    var a10 = vec4<f32>(0.0); var a11 = vec4<f32>(0.0);
+    var a20 = vec4<f32>(0.0); var a21 = vec4<f32>(0.0);
+    var a30 = vec4<f32>(0.0); var a31 = vec4<f32>(0.0);
+    for (var kk = 0u; kk < p.k; kk = kk + 1u) {
+        let x = A4[ab + kk * acs + rq];
+        let brow = bb + kk * brs;
+        let b0 = B4[brow + cq0];
+        let b1 = B4[brow + cq1];
+        a00 = fma(vec4<f32>(x.x), b0, a00); a01 = fma(vec4<f32>(x.x), b1, a01);
+        a10 = fma(vec4<f32>(x.y), b0, a10); a11 = fma(vec4<f32>(x.y), b1, a11);
+        a20 = fma(vec4<f32>(x.z), b0, a20); a21 = fma(vec4<f32>(x.z), b1, a21);
+        a30 = fma(vec4<f32>(x.w), b0, a30); a31 = fma(vec4<f32>(x.w), b1, a31);
+    }
+    store_block(md, row0, col0, a00, a10, a20, a30);
+    if (col0 + 4u < p.n) {
+        store_block(md, row0, col0 + 4u, a01, a11, a21, a31);
+    }
+}

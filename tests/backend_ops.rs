@@ -37,6 +37,8 @@ struct GemmCase {
     n: usize,
     g: Gemm,
     bias: Option<bool>, // Some(shared)
+    /// offset of `b` inside its buffer (4 keeps the vec4 kernels eligible, 3 forces the strided one)
+    pad: usize,
     seed: u64,
 }
 
@@ -48,7 +50,7 @@ fn gemm_case<B: Backend>(be: &B, c: GemmCase) -> Vec<Vec<f64>> {
     let b_shape = if c.g.trans_b { [mb, c.n, c.k] } else { [mb, c.k, c.n] };
     let a = up(be, &rng.vec(a_shape.iter().product()), &a_shape);
     // b lives inside a larger buffer at an odd offset, like a weight inside a parameter set.
-    let pad = 3;
+    let pad = c.pad;
     let bn: usize = b_shape.iter().product();
     let b_buf = up(be, &rng.vec(bn + 2 * pad), &[bn + 2 * pad]);
     let b = b_buf.sub(pad, &b_shape);
@@ -96,6 +98,7 @@ fn gemm_matches_f64_reference() {
                 modules,
                 shared_a: modules > 1 && trial % 3 == 0,
                 shared_b: false,
+                pad: 3,
                 m,
                 k,
                 n,
@@ -108,12 +111,42 @@ fn gemm_matches_f64_reference() {
             cases += 1;
         }
     }
+    // Multiples of 4 with aligned offsets: the vec4 kernels (nn, nt, tn layouts), including
+    // column counts that end in a half block (n % 8 == 4).
+    let dims4 = [4usize, 8, 12, 36, 260];
+    for trial in 0..16 {
+        let (m, k, n) = (dims4[rng.below(5)], dims4[rng.below(5)], dims4[rng.below(5)]);
+        let modules = if trial % 2 == 0 { 1 } else { 5 };
+        let g = Gemm {
+            trans_a: trial % 4 >= 2,
+            trans_b: trial % 8 >= 4,
+            act: [Act::Identity, Act::Relu, Act::Tanh][trial % 3],
+            accumulate: false,
+        };
+        let g = if trial % 5 == 3 { Gemm { act: Act::Identity, accumulate: true, ..g } } else { g };
+        let bias = if g.accumulate { None } else { Some(trial % 3 == 0) };
+        let c = GemmCase {
+            modules,
+            shared_a: trial % 3 == 1,
+            shared_b: trial % 7 == 6,
+            m,
+            k,
+            n,
+            g,
+            bias,
+            pad: 4,
+            seed: rng.next_u64(),
+        };
+        parity!(format!("gemm {c:?}"), 2e-6 * (k as f64).sqrt(), gpus, gemm_case, c);
+        cases += 1;
+    }
     // The shapes the agents use: the LSTM gate product and an input projection.
     for &(m, k, n, modules) in &[(10usize, 256usize, 1024usize, 1usize), (10, 256, 1024, 5), (200, 64, 256, 1)] {
         let c = GemmCase {
             modules,
             shared_a: true,
             shared_b: false,
+            pad: 4,
             m,
             k,
             n,
@@ -124,7 +157,7 @@ fn gemm_matches_f64_reference() {
         parity!(format!("gemm {c:?}"), 1e-5, gpus, gemm_case, c);
         cases += 1;
     }
-    assert_eq!(cases, 31);
+    assert_eq!(cases, 47);
 }
 
 fn unary_case<B: Backend>(be: &B, op: Unary, n: usize, seed: u64) -> Vec<Vec<f64>> {

@@ -57,6 +57,29 @@ fn reg_workgroup(m: usize) -> (u32, u32) {
     }
 }
 
+/// The vec4 register kernel for this layout, with the columns one invocation covers, or the
+/// strided scalar kernel when sizes, strides or offsets are not multiples of 4.
+fn vec4_layout(g: &GemmGeometry, a_off: usize, b_off: usize) -> (&'static str, usize) {
+    let q = |x: usize| x % 4 == 0;
+    let [ars, acs, ams] = g.a_strides;
+    let [brs, bcs, bms] = g.b_strides;
+    if !(q(a_off) && q(b_off) && q(ams) && q(bms)) {
+        return ("gemm_reg", 4);
+    }
+    if acs == 1 && q(ars) && q(g.k) {
+        if bcs == 1 && q(brs) && q(g.n) && g.n >= 4 {
+            return ("gemm_nn4", 8);
+        }
+        if brs == 1 && q(bcs) {
+            return ("gemm_nt4", 4);
+        }
+    }
+    if ars == 1 && q(acs) && q(g.m) && bcs == 1 && q(brs) && q(g.n) && g.n >= 4 {
+        return ("gemm_tn4", 8);
+    }
+    ("gemm_reg", 4)
+}
+
 pub(super) fn gemm(be: &GpuBackend, a: &GpuTensor, b: &GpuTensor, bias: Option<&GpuTensor>, out: &GpuTensor, g: Gemm) {
     let geo = GemmGeometry::new(a.shape(), b.shape(), bias.map(|t| t.shape()), out.shape(), &g);
     no_alias("gemm", out, &[a, b]);
@@ -90,14 +113,15 @@ pub(super) fn gemm(be: &GpuBackend, a: &GpuTensor, b: &GpuTensor, bias: Option<&
     match be.gemm_variant {
         GemmVariant::Reg => {
             let (wx, wy) = reg_workgroup(geo.m);
+            let (entry, cols) = vec4_layout(&geo, a.offset, b.offset);
             let key = KernelKey {
                 file: "gemm.wgsl",
-                entry: "gemm_reg",
+                entry,
                 reads: 3,
                 writes: 1,
                 constants: vec![("WG_X", wx), ("WG_Y", wy)],
             };
-            let gx = geo.n.div_ceil(4).div_ceil(wx as usize) as u32;
+            let gx = geo.n.div_ceil(cols).div_ceil(wx as usize) as u32;
             let gy = geo.m.div_ceil(4).div_ceil(wy as usize) as u32;
             be.dispatch(key, &[a, b, bias_t, out], &params, [gx, gy, modules]);
         }
