@@ -132,6 +132,133 @@ impl AdamStep {
     }
 }
 
+/// Recurrent cell types, with PyTorch's gate orders (LSTM i,f,g,o; GRU r,z,n; VRNN = Elman RNN
+/// with tanh).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Cell {
+    Lstm,
+    Gru,
+    Vrnn,
+}
+
+impl Cell {
+    /// Gate blocks in `weight_ih` / `weight_hh` (rows = gates · hidden).
+    pub fn gates(self) -> usize {
+        match self {
+            Cell::Lstm => 4,
+            Cell::Gru => 3,
+            Cell::Vrnn => 1,
+        }
+    }
+    /// Values per hidden unit the forward pass keeps for BPTT (LSTM i,f,g,o; GRU r,z,n and the
+    /// recurrent part of n; VRNN keeps nothing beyond its outputs).
+    pub fn cache_width(self) -> usize {
+        match self {
+            Cell::Lstm => 4,
+            Cell::Gru => 4,
+            Cell::Vrnn => 0,
+        }
+    }
+    pub(crate) fn code(self) -> u32 {
+        match self {
+            Cell::Lstm => 0,
+            Cell::Gru => 1,
+            Cell::Vrnn => 2,
+        }
+    }
+}
+
+/// Geometry of a module-batched recurrent layer over `steps` time steps. Sequence tensors are
+/// time-major:
+///
+/// | tensor | shape | content |
+/// |---|---|---|
+/// | `xp` | `[M, T, B, G·H]` | input projection `x·W_ihᵀ + b_ih` of every step |
+/// | `w_hh`, `b_hh` | `[M, G·H, H]`, `[M, G·H]` | recurrent weights (PyTorch layout) |
+/// | `hs`, `cs` | `[M, T+1, B, H]` | states; index 0 is the initial state, `t+1` the output of step `t` (`cs`: LSTM only) |
+/// | `cache` | `[M, T, B, W·H]` | gate activations kept for BPTT ([`Cell::cache_width`]) |
+/// | `dh_out` | `[M, T, B, H]` | upstream gradient of every output `hs[t+1]` |
+/// | `mask` | `[T, B]` | 1 on valid steps, 0 on padding: multiplies `dh_out` |
+/// | `dxp` | `[M, T, B, G·H]` | gradient of `xp` (so of `b_ih`, `W_ih` and the input) |
+/// | `da` | `[M, T, B, G·H]` | GRU only: gradient of the recurrent pre-activations `h·W_hhᵀ + b_hh` (differs from `dxp` in the n block) |
+/// | `carry` | `[M, B, H]` | state gradient carried from step t+1 to t (LSTM: dc; GRU: dh·z); zero it before the last step |
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RnnShape {
+    pub cell: Cell,
+    pub modules: usize,
+    pub steps: usize,
+    pub batch: usize,
+    pub hidden: usize,
+}
+
+/// The buffers of one recurrent layer's forward pass (see [`RnnShape`]).
+pub struct RnnForward<'a, T> {
+    pub xp: &'a T,
+    pub w_hh: &'a T,
+    pub b_hh: &'a T,
+    pub hs: &'a T,
+    /// LSTM only.
+    pub cs: Option<&'a T>,
+    /// None: forward only (targets, acting), nothing kept for BPTT.
+    pub cache: Option<&'a T>,
+}
+
+/// The buffers of one recurrent layer's backward pass (see [`RnnShape`]).
+pub struct RnnBackward<'a, T> {
+    pub dh_out: &'a T,
+    pub mask: Option<&'a T>,
+    pub w_hh: &'a T,
+    pub hs: &'a T,
+    pub cs: Option<&'a T>,
+    pub cache: &'a T,
+    pub dxp: &'a T,
+    /// GRU only.
+    pub da: Option<&'a T>,
+    pub carry: &'a T,
+}
+
+impl RnnShape {
+    pub fn gh(&self) -> usize {
+        self.cell.gates() * self.hidden
+    }
+    /// Checks every buffer's size against the geometry (same message on both backends).
+    pub fn check_forward<T: TensorView>(&self, t: usize, f: &RnnForward<T>) {
+        let (m, tt, b, h, gh) = (self.modules, self.steps, self.batch, self.hidden, self.gh());
+        assert!(t < tt, "rnn step {t} of {tt}");
+        let want = |name: &str, x: &T, n: usize| assert_eq!(x.len(), n, "rnn {name}: {:?} for {self:?}", x.shape());
+        want("xp", f.xp, m * tt * b * gh);
+        want("w_hh", f.w_hh, m * gh * h);
+        want("b_hh", f.b_hh, m * gh);
+        want("hs", f.hs, m * (tt + 1) * b * h);
+        if self.cell == Cell::Lstm {
+            want("cs", f.cs.expect("LSTM needs cs"), m * (tt + 1) * b * h);
+        }
+        if let Some(c) = f.cache {
+            want("cache", c, m * tt * b * self.cell.cache_width() * h);
+        }
+    }
+    pub fn check_backward<T: TensorView>(&self, t: usize, g: &RnnBackward<T>) {
+        let (m, tt, b, h, gh) = (self.modules, self.steps, self.batch, self.hidden, self.gh());
+        assert!(t < tt, "rnn step {t} of {tt}");
+        let want = |name: &str, x: &T, n: usize| assert_eq!(x.len(), n, "rnn {name}: {:?} for {self:?}", x.shape());
+        want("dh_out", g.dh_out, m * tt * b * h);
+        if let Some(mk) = g.mask {
+            want("mask", mk, tt * b);
+        }
+        want("w_hh", g.w_hh, m * gh * h);
+        want("hs", g.hs, m * (tt + 1) * b * h);
+        if self.cell == Cell::Lstm {
+            want("cs", g.cs.expect("LSTM needs cs"), m * (tt + 1) * b * h);
+        }
+        want("cache", g.cache, m * tt * b * self.cell.cache_width() * h);
+        want("dxp", g.dxp, m * tt * b * gh);
+        if self.cell == Cell::Gru {
+            want("da", g.da.expect("GRU needs da"), m * tt * b * gh);
+        }
+        want("carry", g.carry, m * b * h);
+    }
+}
+
 /// What every tensor handle can tell about itself.
 pub trait TensorView: Clone {
     fn shape(&self) -> &[usize];
@@ -216,6 +343,15 @@ pub trait Backend {
     /// `out` is normal number `counter + i` of stream `key` (see [`philox`]). The same key and
     /// counter give the same numbers on every backend (to float rounding of `ln`/`cos`/`sin`).
     fn randn(&self, out: &Self::Tensor, key: u64, counter: u64);
+
+    /// Step `t` of a recurrent layer, fused: `a = xp[t] + hs[t]·W_hhᵀ + b_hh`, the cell's gate
+    /// nonlinearities and state update, writing `hs[t+1]` (and `cs[t+1]`, `cache[t]`).
+    fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<Self::Tensor>);
+
+    /// Reverse step `t` of BPTT (call for `t = T−1 … 0`), fused: `dh = mask·dh_out[t] +
+    /// da[t+1]·W_hh (+ carry)`, then the gate gradients of step `t` into `dxp[t]` (`da[t]`) and
+    /// the new `carry`.
+    fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<Self::Tensor>);
 }
 
 /// Number of modules and the matrix shape `(rows, cols)` of a tensor: a 2-D tensor is one

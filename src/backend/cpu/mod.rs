@@ -5,10 +5,12 @@
 //! Loops are plain; matrix products go to `matrixmultiply` (faster than the `gemm` crate on the
 //! machines we measured, see BENCHMARKS.md).
 
+mod rnn;
+
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 use super::{
-    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, Scalar,
+    RnnBackward, RnnForward, RnnShape, copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, Scalar,
     TensorView, Unary,
 };
 
@@ -382,6 +384,14 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 i += 1;
             }
         }
+    }
+
+    fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T>>) {
+        rnn::step(shape, t, f);
+    }
+
+    fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
+        rnn::step_backward(shape, t, g);
     }
 }
 

@@ -21,6 +21,7 @@ mod indexing;
 mod optim;
 mod random;
 mod reduce;
+mod rnn;
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
@@ -29,7 +30,7 @@ use std::sync::Arc;
 use anyhow::{anyhow, bail, Result};
 
 use super::device::describe_adapter;
-use super::{AdamStep, Backend, Binary, Gemm, TensorView, Unary};
+use super::{AdamStep, Backend, Binary, Gemm, RnnBackward, RnnForward, RnnShape, TensorView, Unary};
 
 pub use gemm::GemmVariant;
 
@@ -41,6 +42,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("reduce.wgsl", include_str!("../../../shaders/reduce.wgsl")),
     ("optim.wgsl", include_str!("../../../shaders/optim.wgsl")),
     ("random.wgsl", include_str!("../../../shaders/random.wgsl")),
+    ("rnn.wgsl", include_str!("../../../shaders/rnn.wgsl")),
 ];
 
 /// Largest parameter block a kernel takes (bytes of push constants).
@@ -130,6 +132,10 @@ pub struct GpuBackend {
     submits: Cell<u64>,
     /// Bound where a kernel's layout has a slot the op does not use.
     dummy: GpuTensor,
+    /// Second and third dummies, for kernels with several optional read-write slots (one
+    /// buffer may not be bound to two read-write slots of one dispatch).
+    dummy2: GpuTensor,
+    dummy3: GpuTensor,
 }
 
 impl GpuBackend {
@@ -164,15 +170,20 @@ impl GpuBackend {
         } else {
             GemmVariant::Tiled
         });
-        let dummy_buf = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("dummy"),
-            size: 16,
-            usage: wgpu::BufferUsages::STORAGE,
-            mapped_at_creation: false,
-        });
-        let dummy = GpuTensor { buf: Arc::new(GpuBuf { buffer: dummy_buf, id: 0 }), offset: 0, shape: vec![4] };
+        let dummy = |id: u64| {
+            let buffer = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("dummy"),
+                size: 16,
+                usage: wgpu::BufferUsages::STORAGE,
+                mapped_at_creation: false,
+            });
+            GpuTensor { buf: Arc::new(GpuBuf { buffer, id: u64::MAX - id }), offset: 0, shape: vec![4] }
+        };
+        let (dummy, dummy2, dummy3) = (dummy(0), dummy(1), dummy(2));
         Ok(GpuBackend {
             dummy,
+            dummy2,
+            dummy3,
             device,
             queue,
             info,
@@ -504,5 +515,13 @@ impl Backend for GpuBackend {
 
     fn randn(&self, out: &GpuTensor, key: u64, counter: u64) {
         random::randn(self, out, key, counter);
+    }
+
+    fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<GpuTensor>) {
+        rnn::step(self, shape, t, f);
+    }
+
+    fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<GpuTensor>) {
+        rnn::step_backward(self, shape, t, g);
     }
 }
