@@ -3,3 +3,4 @@
 pub mod backend;
 pub mod bench;
 pub mod info;
+pub mod nn;

@@ -17,6 +17,12 @@ struct Cli {
 enum Command {
     /// List every GPU adapter (backend, type, driver, limits, features) and the device `auto` picks.
     Info,
+    /// List the environments (id, observation and action sizes, episode length, description),
+    /// or draw an episode of one.
+    Envs {
+        #[command(subcommand)]
+        what: Option<EnvsWhat>,
+    },
     /// Benchmarks: medians of repeated runs, every available backend in one process.
     Bench {
         #[command(subcommand)]
@@ -25,7 +31,32 @@ enum Command {
 }
 
 #[derive(Subcommand)]
+enum EnvsWhat {
+    /// Draw one episode as a picture (.svg or .png): watermaze arena and path, push-r-bump finger
+    /// track and bumps, pendulum/cartpole angle and position over time, reacher arm and goal.
+    Render {
+        /// Environment id (see `rocp-gpu envs`).
+        #[arg(long)]
+        env: String,
+        /// `random` (uniform actions) or `scripted` (a hand-written controller that solves the task).
+        #[arg(long, default_value = "scripted")]
+        policy: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output file; the extension (.svg or .png) picks the format.
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum BenchWhat {
+    /// Single-thread environment steps per second, every environment (random actions).
+    Envs {
+        /// Seconds of stepping per environment and repeat.
+        #[arg(long, default_value_t = 0.5)]
+        seconds: f64,
+    },
     /// GEMM at the shapes training uses (10x512x1024, 2000x512x1024, 1024^3, 5 modules) on the
     /// CPU backend and every wgpu adapter; GFLOP/s and the ratio to the CPU backend.
     Kernels {
@@ -41,7 +72,22 @@ enum BenchWhat {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Info => print!("{}", rocp_gpu::info::report()),
+        Command::Envs { what: None } => print!("{}", rocp_envs::envs_table()),
+        Command::Envs { what: Some(EnvsWhat::Render { env, policy, seed, out }) } => {
+            let r = rocp_envs::render_episode(&env, &policy, seed, &out).map_err(|e| anyhow::anyhow!("{e}"))?;
+            println!(
+                "{}: {} policy, seed {}, {} steps, return {:.3}{} -> {}",
+                r.id,
+                r.policy,
+                r.seed,
+                r.steps,
+                r.episode_return,
+                r.success.map(|s| format!(", success {s}")).unwrap_or_default(),
+                r.out.display()
+            );
+        }
         Command::Bench { what } => match what {
+            BenchWhat::Envs { seconds } => print!("{}", rocp_envs::bench_table(&rocp_envs::bench_envs(seconds))),
             BenchWhat::Kernels { samples, all_kernels } => {
                 let rows = bench::kernels::run(samples.max(1), all_kernels)?;
                 print!("{}", bench::kernels::table(&rows));

@@ -10,8 +10,8 @@ mod rnn;
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 use super::{
-    RnnBackward, RnnForward, RnnShape, copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, Scalar,
-    TensorView, Unary,
+    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, RnnBackward,
+    RnnForward, RnnShape, Scalar, TensorView, Unary,
 };
 
 /// A view into host memory.

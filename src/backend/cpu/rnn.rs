@@ -31,7 +31,22 @@ pub(super) fn step<T: Scalar>(s: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T
         let wo = f.w_hh.offset + md * gh * h;
         // SAFETY: ranges checked by check_forward; `a` is a separate allocation.
         unsafe {
-            T::gemm_raw(b, h, gh, T::ONE, hs[h_prev..].as_ptr(), h as isize, 1, w[wo..].as_ptr(), 1, h as isize, T::ONE, a.as_mut_ptr(), gh as isize, 1);
+            T::gemm_raw(
+                b,
+                h,
+                gh,
+                T::ONE,
+                hs[h_prev..].as_ptr(),
+                h as isize,
+                1,
+                w[wo..].as_ptr(),
+                1,
+                h as isize,
+                T::ONE,
+                a.as_mut_ptr(),
+                gh as isize,
+                1,
+            );
         }
         let h_next = h_prev + b * h;
         for r in 0..b {
@@ -106,7 +121,22 @@ pub(super) fn step_backward<T: Scalar>(s: &RnnShape, t: usize, g: &RnnBackward<C
             let wo = g.w_hh.offset + md * gh * h;
             // SAFETY: ranges checked by check_backward; `dh` is a separate allocation.
             unsafe {
-                T::gemm_raw(b, gh, h, T::ONE, src[ao..].as_ptr(), gh as isize, 1, w[wo..].as_ptr(), h as isize, 1, T::ONE, dh.as_mut_ptr(), h as isize, 1);
+                T::gemm_raw(
+                    b,
+                    gh,
+                    h,
+                    T::ONE,
+                    src[ao..].as_ptr(),
+                    gh as isize,
+                    1,
+                    w[wo..].as_ptr(),
+                    h as isize,
+                    1,
+                    T::ONE,
+                    dh.as_mut_ptr(),
+                    h as isize,
+                    1,
+                );
             }
         }
         let hp0 = g.hs.offset + ((md * (tt + 1) + t) * b) * h; // hs[t] = h_prev

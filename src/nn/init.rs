@@ -1,0 +1,40 @@
+//! Host-side random numbers for initialisation: Philox4x32-10 words, so a seed gives the same
+//! network on every machine and every crate version.
+
+use crate::backend::philox::{philox4x32_10, word_to_unit};
+
+pub struct HostRng {
+    key: u64,
+    counter: u64,
+    buf: [u32; 4],
+    used: usize,
+}
+
+impl HostRng {
+    pub fn new(seed: u64) -> Self {
+        HostRng { key: seed, counter: 0, buf: [0; 4], used: 4 }
+    }
+    pub fn next_u32(&mut self) -> u32 {
+        if self.used == 4 {
+            let c = self.counter;
+            self.buf =
+                philox4x32_10([c as u32, (c >> 32) as u32, 0x1417, 0], [self.key as u32, (self.key >> 32) as u32]);
+            self.counter += 1;
+            self.used = 0;
+        }
+        self.used += 1;
+        self.buf[self.used - 1]
+    }
+    /// Uniform in (0, 1).
+    pub fn unit(&mut self) -> f64 {
+        word_to_unit(self.next_u32())
+    }
+    /// Uniform in (−a, a).
+    pub fn symmetric(&mut self, a: f64) -> f64 {
+        a * (2.0 * self.unit() - 1.0)
+    }
+    /// A generator for a named sub-stream (independent of draw order elsewhere).
+    pub fn fork(&mut self, tag: u64) -> HostRng {
+        HostRng::new(self.key.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ tag.wrapping_add(self.next_u32() as u64))
+    }
+}

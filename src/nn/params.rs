@@ -1,0 +1,212 @@
+//! Parameter sets: every tensor of a network in one flat buffer (values), with a gradient buffer
+//! and Adam's two moment buffers of the same layout. Layers see named views; Adam, polyak
+//! averaging and gradient norms see one flat vector each (one dispatch).
+//!
+//! Names follow PyTorch (`weight_ih_l0`, `0.weight`, ...) so a set saved as safetensors loads
+//! into `torch.nn` modules. A leading module dimension `M` holds M independent copies (e.g. Q1
+//! and Q2); `save_module` writes one of them with PyTorch's shapes.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{anyhow, bail, Context, Result};
+
+use crate::backend::{AdamStep, Backend, Scalar, TensorView};
+
+#[derive(Clone, Debug)]
+pub struct Entry {
+    pub name: String,
+    /// Element offset inside the flat buffers.
+    pub offset: usize,
+    /// Full shape, module dimension first.
+    pub shape: Vec<usize>,
+}
+
+impl Entry {
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Collects parameter shapes and their initial values before the buffers are allocated.
+#[derive(Default)]
+pub struct ParamsBuilder {
+    entries: Vec<Entry>,
+    init: Vec<f64>,
+}
+
+impl ParamsBuilder {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Add a tensor of `shape` with values from `init` (row-major). Offsets are kept multiples
+    /// of 4 so GPU kernels can use vec4 loads.
+    pub fn add(&mut self, name: impl Into<String>, shape: &[usize], init: impl FnMut() -> f64) -> &mut Self {
+        let name = name.into();
+        assert!(!self.entries.iter().any(|e| e.name == name), "duplicate parameter {name}");
+        while self.init.len() % 4 != 0 {
+            self.init.push(0.0);
+        }
+        let n: usize = shape.iter().product();
+        self.entries.push(Entry { name, offset: self.init.len(), shape: shape.to_vec() });
+        self.init.extend(std::iter::repeat_with(init).take(n));
+        self
+    }
+    pub fn build<B: Backend>(self, be: &B) -> Params<B> {
+        let n = self.init.len().max(1);
+        let mut host: Vec<B::Elem> = self.init.iter().map(|&x| B::Elem::from_f64(x)).collect();
+        host.resize(n, B::Elem::ZERO);
+        Params {
+            values: be.from_host(&host, &[n]),
+            grads: be.zeros(&[n]),
+            m: be.zeros(&[n]),
+            v: be.zeros(&[n]),
+            entries: self.entries,
+            step: 0,
+        }
+    }
+}
+
+pub struct Params<B: Backend> {
+    pub values: B::Tensor,
+    pub grads: B::Tensor,
+    pub m: B::Tensor,
+    pub v: B::Tensor,
+    pub entries: Vec<Entry>,
+    /// Adam steps taken.
+    pub step: u32,
+}
+
+impl<B: Backend> Params<B> {
+    pub fn entry(&self, name: &str) -> &Entry {
+        self.entries.iter().find(|e| e.name == name).unwrap_or_else(|| panic!("no parameter named {name}"))
+    }
+    pub fn value(&self, name: &str) -> B::Tensor {
+        let e = self.entry(name);
+        self.values.sub(e.offset, &e.shape)
+    }
+    pub fn grad(&self, name: &str) -> B::Tensor {
+        let e = self.entry(name);
+        self.grads.sub(e.offset, &e.shape)
+    }
+    /// Total elements (including alignment padding).
+    pub fn len(&self) -> usize {
+        self.values.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+    pub fn zero_grads(&self, be: &B) {
+        be.fill(&self.grads, 0.0);
+    }
+    /// One Adam step on all parameters (PyTorch defaults: betas 0.9/0.999, eps 1e-8), with
+    /// optional gradient-norm clipping on the device first.
+    pub fn adam(&mut self, be: &B, lr: f32, clip_norm: Option<f32>, scratch: &B::Tensor) {
+        if let Some(c) = clip_norm {
+            be.sum_squares(&self.grads, scratch);
+            be.clip_by_norm(&self.grads, scratch, c);
+        }
+        self.step += 1;
+        be.adam(&self.values, &self.grads, &self.m, &self.v, AdamStep::new(lr, self.step));
+    }
+    /// `self = rho·self + (1−rho)·source` (targets; same layout required).
+    pub fn polyak_from(&self, be: &B, source: &Params<B>, rho: f32) {
+        assert_eq!(self.values.len(), source.values.len(), "polyak between different layouts");
+        be.polyak(&self.values, &source.values, rho);
+    }
+    /// A copy of the values with the same layout (targets start as copies).
+    pub fn clone_values(&self, be: &B) -> Params<B> {
+        let n = self.values.len();
+        let p = Params {
+            values: be.zeros(&[n]),
+            grads: be.zeros(&[n]),
+            m: be.zeros(&[n]),
+            v: be.zeros(&[n]),
+            entries: self.entries.clone(),
+            step: 0,
+        };
+        be.copy(&self.values, &p.values);
+        p
+    }
+    /// Every parameter read back as f64, by name (full shape).
+    pub fn to_host(&self, be: &B) -> BTreeMap<String, (Vec<usize>, Vec<f64>)> {
+        let all: Vec<f64> = be.read(&self.values).into_iter().map(|x| x.to_f64()).collect();
+        self.entries
+            .iter()
+            .map(|e| (e.name.clone(), (e.shape.clone(), all[e.offset..e.offset + e.len()].to_vec())))
+            .collect()
+    }
+    /// Gradients read back as f64, by name.
+    pub fn grads_to_host(&self, be: &B) -> BTreeMap<String, Vec<f64>> {
+        let all: Vec<f64> = be.read(&self.grads).into_iter().map(|x| x.to_f64()).collect();
+        self.entries.iter().map(|e| (e.name.clone(), all[e.offset..e.offset + e.len()].to_vec())).collect()
+    }
+    /// Overwrite module `module` of parameter `name` with `data` (PyTorch shape, row-major).
+    pub fn set_module(&self, be: &B, name: &str, module: usize, data: &[f64]) -> Result<()> {
+        let e = self.entry(name);
+        let per = e.len() / e.shape[0];
+        if data.len() != per {
+            bail!("parameter {name}: got {} values, module holds {per} ({:?})", data.len(), &e.shape[1..]);
+        }
+        let v: Vec<B::Elem> = data.iter().map(|&x| B::Elem::from_f64(x)).collect();
+        be.write(&self.values.sub(e.offset + module * per, &[per]), &v);
+        Ok(())
+    }
+
+    /// Save module `module` of every parameter (names prefixed with `prefix`) as f32
+    /// safetensors, with PyTorch's shapes (the module dimension dropped).
+    pub fn save_module(&self, be: &B, module: usize, prefix: &str, path: &Path) -> Result<()> {
+        let host = self.to_host(be);
+        let mut bufs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (name, (shape, data)) in &host {
+            let per = data.len() / shape[0];
+            let bytes: Vec<u8> =
+                data[module * per..(module + 1) * per].iter().flat_map(|&x| (x as f32).to_le_bytes()).collect();
+            bufs.push((format!("{prefix}{name}"), shape[1..].to_vec(), bytes));
+        }
+        let views: Vec<(String, safetensors::tensor::TensorView)> = bufs
+            .iter()
+            .map(|(n, s, b)| {
+                Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)?))
+            })
+            .collect::<Result<_, safetensors::SafeTensorError>>()?;
+        let tmp = path.with_extension("safetensors.tmp");
+        safetensors::serialize_to_file(views, None, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+        Ok(())
+    }
+
+    /// Load module `module` of every parameter from a safetensors file written by
+    /// [`Params::save_module`] or by PyTorch (f32 or f64). Missing names or wrong shapes are errors
+    /// that name the tensor.
+    pub fn load_module(&self, be: &B, module: usize, prefix: &str, path: &Path) -> Result<()> {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| anyhow!("{} is not a valid safetensors file: {e}", path.display()))?;
+        for e in &self.entries {
+            let key = format!("{prefix}{}", e.name);
+            let t = st.tensor(&key).map_err(|_| anyhow!("{}: missing tensor {key}", path.display()))?;
+            if t.shape() != &e.shape[1..] {
+                bail!("{}: tensor {key} has shape {:?}, expected {:?}", path.display(), t.shape(), &e.shape[1..]);
+            }
+            self.set_module(be, &e.name, module, &tensor_f64(&t)?)?;
+        }
+        Ok(())
+    }
+}
+
+/// A safetensors tensor as f64 values (F32 or F64 only).
+pub fn tensor_f64(t: &safetensors::tensor::TensorView) -> Result<Vec<f64>> {
+    Ok(match t.dtype() {
+        safetensors::Dtype::F64 => {
+            t.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
+        }
+        safetensors::Dtype::F32 => {
+            t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()
+        }
+        d => bail!("unsupported dtype {d:?}"),
+    })
+}

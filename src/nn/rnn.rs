@@ -1,0 +1,263 @@
+//! The recurrent summarizer: L stacked LSTM/GRU/VRNN layers of H units over a batch of
+//! sequences, zero initial state, an output at every step; M independent modules (actor, Q1,
+//! Q2, targets, seeds) in every dispatch.
+//!
+//! Per layer the forward pass is one GEMM for the input projection of all steps, then one fused
+//! dispatch per step (`Backend::rnn_step`). BPTT is one fused dispatch per step in reverse time
+//! (`Backend::rnn_step_backward`), then the weight gradients as GEMMs over all steps at once.
+//! Sequences are time-major: `x` is `[Mx, T, B, in]` (Mx = 1: one input shared by all modules),
+//! outputs are `[M, T, B, H]`. Parameter names are `torch.nn.LSTM`'s: `weight_ih_l{k}`
+//! `[G·H, in]`, `weight_hh_l{k}` `[G·H, H]`, `bias_ih_l{k}`, `bias_hh_l{k}` (module dim first).
+
+use super::{HostRng, Params, ParamsBuilder};
+use crate::backend::{Backend, Cell, Gemm, RnnBackward, RnnForward, RnnShape, TensorView};
+
+#[derive(Clone, Debug)]
+pub struct Rnn {
+    pub cell: Cell,
+    pub layers: usize,
+    pub input: usize,
+    pub hidden: usize,
+    pub modules: usize,
+    pub prefix: String,
+}
+
+/// Buffers of one layer, sized for up to `t_max` steps of `b_max` sequences.
+struct LayerWork<B: Backend> {
+    xp: B::Tensor,
+    hs: B::Tensor,
+    cs: B::Tensor,
+    cache: B::Tensor,
+    out: B::Tensor,
+    dxp: B::Tensor,
+    da: B::Tensor,
+    carry: B::Tensor,
+    /// Gradient of this layer's output (written by the layer above; the top layer's comes from
+    /// the caller).
+    dout: B::Tensor,
+}
+
+pub struct RnnWork<B: Backend> {
+    t_max: usize,
+    b_max: usize,
+    layers: Vec<LayerWork<B>>,
+}
+
+/// Carried state for step-by-step inference: per layer `h` (and `c`) of `[M, B, H]`.
+pub struct RnnState<B: Backend> {
+    pub h: Vec<B::Tensor>,
+    pub c: Vec<B::Tensor>,
+}
+
+impl Rnn {
+    /// PyTorch's init for recurrent layers: every weight and bias U(±1/√H).
+    #[allow(clippy::too_many_arguments)]
+    pub fn declare(
+        pb: &mut ParamsBuilder,
+        prefix: &str,
+        cell: Cell,
+        layers: usize,
+        input: usize,
+        hidden: usize,
+        modules: usize,
+        rng: &mut HostRng,
+    ) -> Rnn {
+        let gh = cell.gates() * hidden;
+        let bound = 1.0 / (hidden as f64).sqrt();
+        for l in 0..layers {
+            let inp = if l == 0 { input } else { hidden };
+            pb.add(format!("{prefix}weight_ih_l{l}"), &[modules, gh, inp], || rng.symmetric(bound));
+            pb.add(format!("{prefix}weight_hh_l{l}"), &[modules, gh, hidden], || rng.symmetric(bound));
+            pb.add(format!("{prefix}bias_ih_l{l}"), &[modules, gh], || rng.symmetric(bound));
+            pb.add(format!("{prefix}bias_hh_l{l}"), &[modules, gh], || rng.symmetric(bound));
+        }
+        Rnn { cell, layers, input, hidden, modules, prefix: prefix.to_string() }
+    }
+
+    fn name(&self, what: &str, l: usize) -> String {
+        format!("{}{what}_l{l}", self.prefix)
+    }
+
+    fn shape(&self, t: usize, b: usize) -> RnnShape {
+        RnnShape { cell: self.cell, modules: self.modules, steps: t, batch: b, hidden: self.hidden }
+    }
+
+    pub fn work<B: Backend>(&self, be: &B, t_max: usize, b_max: usize) -> RnnWork<B> {
+        let (m, h, gh) = (self.modules, self.hidden, self.cell.gates() * self.hidden);
+        let n = t_max * b_max;
+        let layers = (0..self.layers)
+            .map(|_| LayerWork {
+                xp: be.zeros(&[m * n * gh]),
+                hs: be.zeros(&[m * (t_max + 1) * b_max * h]),
+                cs: be.zeros(&[m * (t_max + 1) * b_max * h]),
+                cache: be.zeros(&[(m * n * self.cell.cache_width() * h).max(1)]),
+                out: be.zeros(&[m * n * h]),
+                dxp: be.zeros(&[m * n * gh]),
+                da: be.zeros(&[m * n * gh]),
+                carry: be.zeros(&[m * b_max * h]),
+                dout: be.zeros(&[m * n * h]),
+            })
+            .collect();
+        RnnWork { t_max, b_max, layers }
+    }
+
+    pub fn zero_state<B: Backend>(&self, be: &B, batch: usize) -> RnnState<B> {
+        let z = || (0..self.layers).map(|_| be.zeros(&[self.modules, batch, self.hidden])).collect();
+        RnnState { h: z(), c: z() }
+    }
+
+    /// Run over `t` steps of `b` sequences. With `keep`, activations are stored for
+    /// [`Rnn::backward`]; without, this is the forward-only mode of targets and acting. With
+    /// `state`, the initial state is taken from it and the final state written back (step-by-step
+    /// inference); otherwise it is zero. Returns the top layer's outputs `[M, T, B, H]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward<B: Backend>(
+        &self,
+        be: &B,
+        ps: &Params<B>,
+        x: &B::Tensor,
+        t: usize,
+        b: usize,
+        w: &RnnWork<B>,
+        keep: bool,
+        state: Option<&RnnState<B>>,
+    ) -> B::Tensor {
+        assert!(t >= 1 && t <= w.t_max && b <= w.b_max, "rnn: {t} steps x {b} sequences exceed the workspace");
+        let (m, h, gh) = (self.modules, self.hidden, self.cell.gates() * self.hidden);
+        let shape = self.shape(t, b);
+        let lstm = self.cell == Cell::Lstm;
+        let mut input = x.clone();
+        for (l, lw) in w.layers.iter().enumerate() {
+            let xp = lw.xp.sub(0, &[m, t * b, gh]);
+            let inp = input.reshape(&[
+                input.len() / (t * b * if l == 0 { self.input } else { h }),
+                t * b,
+                if l == 0 { self.input } else { h },
+            ]);
+            be.gemm(
+                &inp,
+                &ps.value(&self.name("weight_ih", l)),
+                Some(&ps.value(&self.name("bias_ih", l))),
+                &xp,
+                Gemm::nt(),
+            );
+            let hs = lw.hs.sub(0, &[m, t + 1, b, h]);
+            let cs = lw.cs.sub(0, &[m, t + 1, b, h]);
+            for md in 0..m {
+                let h0 = hs.sub(md * (t + 1) * b * h, &[b * h]);
+                let c0 = cs.sub(md * (t + 1) * b * h, &[b * h]);
+                match state {
+                    Some(st) => {
+                        be.copy(&st.h[l].sub(md * b * h, &[b * h]), &h0);
+                        if lstm {
+                            be.copy(&st.c[l].sub(md * b * h, &[b * h]), &c0);
+                        }
+                    }
+                    None => {
+                        be.fill(&h0, 0.0);
+                        if lstm {
+                            be.fill(&c0, 0.0);
+                        }
+                    }
+                }
+            }
+            let cache = lw.cache.sub(0, &[(m * t * b * self.cell.cache_width() * h).max(1)]);
+            let f = RnnForward {
+                xp: &xp,
+                w_hh: &ps.value(&self.name("weight_hh", l)),
+                b_hh: &ps.value(&self.name("bias_hh", l)),
+                hs: &hs,
+                cs: lstm.then_some(&cs),
+                cache: (keep && self.cell != Cell::Vrnn).then_some(&cache),
+            };
+            for step in 0..t {
+                be.rnn_step(&shape, step, &f);
+            }
+            // contiguous outputs [M, T, B, H] for the next layer and the heads
+            let out = lw.out.sub(0, &[m, t, b, h]);
+            for md in 0..m {
+                be.copy(&hs.sub((md * (t + 1) + 1) * b * h, &[t * b * h]), &out.sub(md * t * b * h, &[t * b * h]));
+                if let Some(st) = state {
+                    be.copy(&hs.sub((md * (t + 1) + t) * b * h, &[b * h]), &st.h[l].sub(md * b * h, &[b * h]));
+                    if lstm {
+                        be.copy(&cs.sub((md * (t + 1) + t) * b * h, &[b * h]), &st.c[l].sub(md * b * h, &[b * h]));
+                    }
+                }
+            }
+            input = out;
+        }
+        input
+    }
+
+    /// BPTT after a `forward(keep = true)` on the same `x`, `t`, `b`: `d_top` is the gradient of
+    /// the outputs `[M, T, B, H]`, `mask` `[T, B]` zeroes padded steps. Accumulates every
+    /// parameter gradient into `ps.grads` and writes `dx` (`[M, T, B, in]`) if asked.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward<B: Backend>(
+        &self,
+        be: &B,
+        ps: &Params<B>,
+        x: &B::Tensor,
+        t: usize,
+        b: usize,
+        w: &RnnWork<B>,
+        mask: Option<&B::Tensor>,
+        d_top: &B::Tensor,
+        dx: Option<&B::Tensor>,
+    ) {
+        let (m, h, gh) = (self.modules, self.hidden, self.cell.gates() * self.hidden);
+        let shape = self.shape(t, b);
+        let lstm = self.cell == Cell::Lstm;
+        let gru = self.cell == Cell::Gru;
+        for l in (0..self.layers).rev() {
+            let lw = &w.layers[l];
+            let hs = lw.hs.sub(0, &[m, t + 1, b, h]);
+            let cs = lw.cs.sub(0, &[m, t + 1, b, h]);
+            let dxp = lw.dxp.sub(0, &[m, t * b, gh]);
+            let da = lw.da.sub(0, &[m, t * b, gh]);
+            let carry = lw.carry.sub(0, &[m, b, h]);
+            let cache = lw.cache.sub(0, &[(m * t * b * self.cell.cache_width() * h).max(1)]);
+            let dout = if l + 1 == self.layers { d_top.clone() } else { lw.dout.sub(0, &[m, t, b, h]) };
+            let w_hh = ps.value(&self.name("weight_hh", l));
+            be.fill(&carry, 0.0);
+            let g = RnnBackward {
+                dh_out: &dout,
+                mask,
+                w_hh: &w_hh,
+                hs: &hs,
+                cs: lstm.then_some(&cs),
+                cache: if self.cell == Cell::Vrnn { &hs } else { &cache },
+                dxp: &dxp,
+                da: gru.then_some(&da),
+                carry: &carry,
+            };
+            for step in (0..t).rev() {
+                be.rnn_step_backward(&shape, step, &g);
+            }
+            let rec = if gru { &da } else { &dxp };
+            let (in_dim, input) = if l == 0 {
+                (self.input, x.reshape(&[x.len() / (t * b * self.input), t * b, self.input]))
+            } else {
+                (h, w.layers[l - 1].out.sub(0, &[m, t * b, h]))
+            };
+            // input weights: dW_ih += dxpᵀ·x, db_ih += Σ dxp (all steps at once)
+            be.gemm(&dxp, &input, None, &ps.grad(&self.name("weight_ih", l)), Gemm::tn().accumulate());
+            be.sum_rows(&dxp, None, &ps.grad(&self.name("bias_ih", l)), false, true);
+            // recurrent weights: dW_hh += daᵀ·h_prev, per module (h_prev = hs[0..T])
+            let gw = ps.grad(&self.name("weight_hh", l));
+            for md in 0..m {
+                let a = rec.sub(md * t * b * gh, &[t * b, gh]);
+                let hp = hs.sub(md * (t + 1) * b * h, &[t * b, h]);
+                be.gemm(&a, &hp, None, &gw.sub(md * gh * h, &[gh, h]), Gemm::tn().accumulate());
+            }
+            be.sum_rows(rec, None, &ps.grad(&self.name("bias_hh", l)), false, true);
+            // gradient of the input: the layer below's output, or the caller's dx
+            let w_ih = ps.value(&self.name("weight_ih", l));
+            if l > 0 {
+                be.gemm(&dxp, &w_ih, None, &w.layers[l - 1].dout.sub(0, &[m, t * b, h]), Gemm::nn());
+            } else if let Some(dx) = dx {
+                be.gemm(&dxp, &w_ih, None, &dx.reshape(&[m, t * b, in_dim]), Gemm::nn());
+            }
+        }
+    }
+}
