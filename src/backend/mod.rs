@@ -233,7 +233,7 @@ impl RnnShape {
         if self.cell == Cell::Lstm {
             want("cs", f.cs.expect("LSTM needs cs"), m * (tt + 1) * b * h);
         }
-        if let Some(c) = f.cache {
+        if let Some(c) = f.cache.filter(|_| self.cell.cache_width() > 0) {
             want("cache", c, m * tt * b * self.cell.cache_width() * h);
         }
     }
@@ -250,7 +250,9 @@ impl RnnShape {
         if self.cell == Cell::Lstm {
             want("cs", g.cs.expect("LSTM needs cs"), m * (tt + 1) * b * h);
         }
-        want("cache", g.cache, m * tt * b * self.cell.cache_width() * h);
+        if self.cell.cache_width() > 0 {
+            want("cache", g.cache, m * tt * b * self.cell.cache_width() * h);
+        }
         want("dxp", g.dxp, m * tt * b * gh);
         if self.cell == Cell::Gru {
             want("da", g.da.expect("GRU needs da"), m * tt * b * gh);
