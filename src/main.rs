@@ -51,6 +51,18 @@ enum EnvsWhat {
 
 #[derive(Subcommand)]
 enum BenchWhat {
+    /// One recurrent summarizer unroll at the paper's size (B=10, T=201, 2x256), forward only
+    /// and forward+BPTT, M = 1 and 5 modules, on the CPU backend and every adapter.
+    Rnn {
+        #[arg(long, default_value_t = 5)]
+        samples: usize,
+        /// Cell types to time (lstm, gru, vrnn).
+        #[arg(long, value_delimiter = ',', default_value = "lstm")]
+        cells: Vec<String>,
+        /// Only the CPU backend.
+        #[arg(long)]
+        cpu_only: bool,
+    },
     /// Single-thread environment steps per second, every environment (random actions).
     Envs {
         /// Seconds of stepping per environment and repeat.
@@ -87,6 +99,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
         }
         Command::Bench { what } => match what {
+            BenchWhat::Rnn { samples, cells, cpu_only } => {
+                let cells = cells.iter().map(|c| parse_cell(c)).collect::<anyhow::Result<Vec<_>>>()?;
+                print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only)?));
+            }
             BenchWhat::Envs { seconds } => print!("{}", rocp_envs::bench_table(&rocp_envs::bench_envs(seconds))),
             BenchWhat::Kernels { samples, all_kernels } => {
                 let rows = bench::kernels::run(samples.max(1), all_kernels)?;
@@ -95,6 +111,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         },
     }
     Ok(())
+}
+
+fn parse_cell(s: &str) -> anyhow::Result<rocp_gpu::backend::Cell> {
+    use rocp_gpu::backend::Cell;
+    match s {
+        "lstm" => Ok(Cell::Lstm),
+        "gru" => Ok(Cell::Gru),
+        "vrnn" | "rnn" => Ok(Cell::Vrnn),
+        o => anyhow::bail!("unknown cell '{o}'; valid cells: lstm, gru, vrnn"),
+    }
 }
 
 fn main() -> ExitCode {

@@ -22,8 +22,11 @@ struct Case {
     seed: u64,
 }
 
-/// Outputs, every gradient, the input gradient and the parameters after one Adam step.
-fn run<B: Backend>(be: &B, c: Case) -> Vec<Vec<f64>> {
+/// Outputs, every gradient, the input gradient and the parameters after one Adam step. The
+/// Adam step uses `adam_grads` (the reference's gradients) when given: its first step moves each
+/// parameter by ±lr whatever |g| is, so gradients near zero that round to the other sign in f32
+/// would say nothing about the optimiser.
+fn run<B: Backend>(be: &B, c: Case, adam_grads: Option<&[f64]>) -> Vec<Vec<f64>> {
     let mut rng = Rng::seeded(c.seed);
     let mut pb = ParamsBuilder::new();
     let rnn = Rnn::declare(&mut pb, "", c.cell, 2, c.inp, c.h, c.modules, &mut HostRng::new(c.seed));
@@ -41,6 +44,12 @@ fn run<B: Backend>(be: &B, c: Case) -> Vec<Vec<f64>> {
     ps.zero_grads(be);
     rnn.backward(be, &ps, &x, c.t, c.b, &w, Some(&mask), &g, Some(&dx));
     let grads = down(be, &ps.grads);
+    if let Some(g) = adam_grads {
+        be.write(
+            &ps.grads,
+            &g.iter().map(|&x| <B::Elem as rocp_gpu::backend::Scalar>::from_f64(x)).collect::<Vec<_>>(),
+        );
+    }
     let scratch = be.zeros(&[1]);
     ps.adam(be, 1e-2, None, &scratch);
     vec![o, grads, down(be, &dx), down(be, &ps.values)]
@@ -66,13 +75,12 @@ fn gpu_networks_match_cpu() {
         cases.push(Case { cell, modules: 2, shared_input: false, t: 60, b: 3, inp: 4, h: 17, seed: rng.next_u64() });
     }
     for c in cases {
-        let want = run(&CpuBackend::<f64>::new(), c);
-        let got32 = run(&CpuBackend::<f32>::new(), c);
-        let got = run(&gpu, c);
+        let want = run(&CpuBackend::<f64>::new(), c, None);
+        let got32 = run(&CpuBackend::<f32>::new(), c, Some(&want[1]));
+        let got = run(&gpu, c, Some(&want[1]));
         for (i, name) in ["output", "parameter gradients", "input gradient", "parameters after Adam"].iter().enumerate()
         {
-            // f32 through up to 60 recurrent steps. After Adam, parameters move by about lr
-            // whatever |g| is, so a gradient near zero may round to the other sign in f32.
+            // f32 through up to 60 recurrent steps
             let tol = 2e-5;
             assert_close(&format!("{c:?} cpu f32: {name}"), &got32[i], &want[i], tol);
             assert_close(&format!("{c:?} gpu: {name}"), &got[i], &want[i], tol);

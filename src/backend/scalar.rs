@@ -40,8 +40,13 @@ pub trait Scalar:
             Self::ZERO
         }
     }
+    /// `exp` for activations: f64 uses the exact libm value (the reference); f32 a branch-free
+    /// polynomial that vectorises (≤ 2 ulp on [-87, 88], NaN passes, saturates beyond).
+    fn act_exp(self) -> Self;
+    /// `tanh` for activations (f32: from `act_exp`, absolute error ≤ 1.2e-7).
+    fn act_tanh(self) -> Self;
     fn sigmoid(self) -> Self {
-        Self::ONE / (Self::ONE + (-self).exp())
+        Self::ONE / (Self::ONE + (-self).act_exp())
     }
     /// `C = alpha·A·B + beta·C` with arbitrary strides (row-major `m×k` times `k×n`).
     #[allow(clippy::too_many_arguments)]
@@ -64,7 +69,7 @@ pub trait Scalar:
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $name:expr, $gemm:path) => {
+    ($t:ty, $name:expr, $exp:path, $tanh:path) => {
         impl Scalar for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -83,6 +88,14 @@ macro_rules! impl_scalar {
             }
             fn tanh(self) -> Self {
                 <$t>::tanh(self)
+            }
+            #[inline(always)]
+            fn act_exp(self) -> Self {
+                $exp(self)
+            }
+            #[inline(always)]
+            fn act_tanh(self) -> Self {
+                $tanh(self)
             }
             fn sqrt(self) -> Self {
                 <$t>::sqrt(self)
@@ -112,11 +125,84 @@ macro_rules! impl_scalar {
                 rsc: isize,
                 csc: isize,
             ) {
-                $gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
+                // gemm computes dst = alpha·dst + beta·lhs·rhs (column stride first).
+                let par = if m >= 64 && m * n * k >= (1 << 21) {
+                    gemm::Parallelism::Rayon(0)
+                } else {
+                    gemm::Parallelism::None
+                };
+                let read_dst = beta != 0.0;
+                gemm::gemm(
+                    m, n, k, c, csc, rsc, read_dst, a, csa, rsa, b, csb, rsb, beta, alpha, false, false, false, par,
+                )
             }
         }
     };
 }
 
-impl_scalar!(f32, "f32", matrixmultiply::sgemm);
-impl_scalar!(f64, "f64", matrixmultiply::dgemm);
+impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32);
+impl_scalar!(f64, "f64", f64::exp, f64::tanh);
+
+/// Cephes-style `expf`: x = n·ln2 + r, |r| ≤ ln2/2, degree-6 polynomial for e^r, 2^n from the
+/// exponent bits. Round-to-nearest by the 1.5·2^23 trick so the loop vectorises without SSE4.1.
+#[inline(always)]
+pub fn fast_exp_f32(x: f32) -> f32 {
+    // NaN fails both comparisons and passes through
+    let x = if x > 88.0 {
+        88.0
+    } else if x < -87.0 {
+        -87.0
+    } else {
+        x
+    };
+    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23
+    let n = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_2e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 0.166_666_65;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits((((n as i32) + 127) << 23) as u32)
+}
+
+/// `tanh(x) = sign(x)·(1 − 2/(e^{2|x|} + 1))`.
+#[inline(always)]
+pub fn fast_tanh_f32(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 - 2.0 / (fast_exp_f32(2.0 * a) + 1.0);
+    if x < 0.0 {
+        -t
+    } else if x >= 0.0 {
+        t
+    } else {
+        x // NaN
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_activations_are_accurate() {
+        let mut worst_exp = 0.0f64;
+        let mut worst_tanh = 0.0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let e = fast_exp_f32(x) as f64;
+            let want = (x as f64).exp();
+            worst_exp = worst_exp.max(((e - want) / want).abs());
+            worst_tanh = worst_tanh.max((fast_tanh_f32(x) as f64 - (x as f64).tanh()).abs());
+            x += 0.001_3;
+        }
+        assert!(worst_exp < 3e-7, "exp relative error {worst_exp}");
+        assert!(worst_tanh < 2e-7, "tanh absolute error {worst_tanh}");
+        assert!(fast_exp_f32(f32::NAN).is_nan() && fast_tanh_f32(f32::NAN).is_nan());
+        assert_eq!(fast_tanh_f32(1e9), 1.0);
+        assert_eq!(fast_tanh_f32(-1e9), -1.0);
+        assert!((1.0f32 / (1.0 + fast_exp_f32(1e9))) < 1e-37);
+    }
+}

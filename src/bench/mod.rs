@@ -2,6 +2,7 @@
 //! so ratios compare like with like.
 
 pub mod kernels;
+pub mod rnn;
 
 use std::time::Instant;
 

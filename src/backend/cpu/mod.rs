@@ -80,7 +80,7 @@ fn act<T: Scalar>(a: Act, x: T) -> T {
     match a {
         Act::Identity => x,
         Act::Relu => x.relu(),
-        Act::Tanh => x.tanh(),
+        Act::Tanh => x.act_tanh(),
     }
 }
 
@@ -192,7 +192,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let (xs, os) = (&xd[x.range()], &mut od[out.range()]);
         match op {
             Unary::Relu => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.relu()),
-            Unary::Tanh => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.tanh()),
+            Unary::Tanh => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.act_tanh()),
             Unary::Sigmoid => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.sigmoid()),
             Unary::Scale(s) => {
                 let s = T::from_f64(s as f64);

@@ -49,43 +49,71 @@ pub(super) fn step<T: Scalar>(s: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T
             );
         }
         let h_next = h_prev + b * h;
+        // Gate math in whole-slice passes so the compiler vectorises the activations.
         for r in 0..b {
-            for j in 0..h {
-                let ar = &a[r * gh..(r + 1) * gh];
-                let ci = ((md * tt + t) * b + r) * cw * h + j;
-                match s.cell {
-                    Cell::Lstm => {
-                        let cs = cs.as_mut().unwrap();
-                        let cp = f.cs.unwrap().offset + ((md * (tt + 1) + t) * b + r) * h + j;
-                        let (i, fg, g, o) = (sig(ar[j]), sig(ar[h + j]), ar[2 * h + j].tanh(), sig(ar[3 * h + j]));
-                        let c = fg * cs[cp] + i * g;
-                        cs[cp + b * h] = c;
-                        hs[h_next + r * h + j] = o * c.tanh();
-                        if let Some(cache) = cache.as_mut() {
-                            let co = f.cache.unwrap().offset + ci;
-                            cache[co] = i;
-                            cache[co + h] = fg;
-                            cache[co + 2 * h] = g;
-                            cache[co + 3 * h] = o;
+            let ar = &mut a[r * gh..(r + 1) * gh];
+            let ci = f.cache.map(|c| c.offset).unwrap_or(0) + ((md * tt + t) * b + r) * cw * h;
+            let hp = h_prev + r * h;
+            let hn_out = h_next + r * h;
+            match s.cell {
+                Cell::Lstm => {
+                    for v in ar[..2 * h].iter_mut() {
+                        *v = sig(*v);
+                    }
+                    for v in ar[3 * h..].iter_mut() {
+                        *v = sig(*v);
+                    }
+                    for v in ar[2 * h..3 * h].iter_mut() {
+                        *v = v.act_tanh();
+                    }
+                    let cs = cs.as_mut().unwrap();
+                    let cp = f.cs.unwrap().offset + ((md * (tt + 1) + t) * b + r) * h;
+                    let (lo, hi) = cs.split_at_mut(cp + b * h);
+                    let (c_prev, c_next) = (&lo[cp..cp + h], &mut hi[..h]);
+                    let (gi, rest) = ar.split_at(h);
+                    let (gf, rest) = rest.split_at(h);
+                    let (gg, go) = rest.split_at(h);
+                    let hrow = &mut hs[hn_out..hn_out + h];
+                    for jj in 0..h {
+                        let c = gf[jj] * c_prev[jj] + gi[jj] * gg[jj];
+                        c_next[jj] = c;
+                        hrow[jj] = go[jj] * c.act_tanh();
+                    }
+                    if let Some(cache) = cache.as_mut() {
+                        for (g, src) in [gi, gf, gg, go].iter().enumerate() {
+                            cache[ci + g * h..ci + (g + 1) * h].copy_from_slice(src);
                         }
                     }
-                    Cell::Gru => {
-                        let xo = xo + r * gh;
-                        let hn = ar[2 * h + j] - xp[xo + 2 * h + j]; // recurrent part: W_hn·h + b_hn
-                        let rr = sig(ar[j]);
-                        let z = sig(ar[h + j]);
-                        let n = (xp[xo + 2 * h + j] + rr * hn).tanh();
-                        let hp = hs[h_prev + r * h + j];
-                        hs[h_next + r * h + j] = (T::ONE - z) * n + z * hp;
-                        if let Some(cache) = cache.as_mut() {
-                            let co = f.cache.unwrap().offset + ci;
-                            cache[co] = rr;
-                            cache[co + h] = z;
-                            cache[co + 2 * h] = n;
-                            cache[co + 3 * h] = hn;
-                        }
+                }
+                Cell::Gru => {
+                    let xo = xo + r * gh;
+                    for v in ar[..2 * h].iter_mut() {
+                        *v = sig(*v);
                     }
-                    Cell::Vrnn => hs[h_next + r * h + j] = ar[j].tanh(),
+                    // recurrent part of n: W_hn·h + b_hn, then n = tanh(x_n + r ⊙ that)
+                    for jj in 0..h {
+                        let hn = ar[2 * h + jj] - xp[xo + 2 * h + jj];
+                        ar[2 * h + jj] = hn;
+                    }
+                    let mut n = vec![T::ZERO; h];
+                    for jj in 0..h {
+                        n[jj] = (xp[xo + 2 * h + jj] + ar[jj] * ar[2 * h + jj]).act_tanh();
+                    }
+                    for jj in 0..h {
+                        let z = ar[h + jj];
+                        let v = (T::ONE - z) * n[jj] + z * hs[hp + jj];
+                        hs[hn_out + jj] = v;
+                    }
+                    if let Some(cache) = cache.as_mut() {
+                        cache[ci..ci + 2 * h].copy_from_slice(&ar[..2 * h]);
+                        cache[ci + 2 * h..ci + 3 * h].copy_from_slice(&n);
+                        cache[ci + 3 * h..ci + 4 * h].copy_from_slice(&ar[2 * h..3 * h]);
+                    }
+                }
+                Cell::Vrnn => {
+                    for jj in 0..h {
+                        hs[hn_out + jj] = ar[jj].act_tanh();
+                    }
                 }
             }
         }
@@ -152,7 +180,7 @@ pub(super) fn step_backward<T: Scalar>(s: &RnnShape, t: usize, g: &RnnBackward<C
                         let co = g.cs.unwrap().offset + ((md * (tt + 1) + t) * b + r) * h + j;
                         let (c_prev, c) = (cs[co], cs[co + b * h]);
                         let (i, f, gg, o) = (cache[ci], cache[ci + h], cache[ci + 2 * h], cache[ci + 3 * h]);
-                        let tc = c.tanh();
+                        let tc = c.act_tanh();
                         let dc = carry[ki] + d * o * (T::ONE - tc * tc);
                         dxp[xi] = dc * gg * i * (T::ONE - i);
                         dxp[xi + h] = dc * c_prev * f * (T::ONE - f);
