@@ -30,8 +30,3 @@ pub fn median_time(mut f: impl FnMut(), mut sync: impl FnMut(), samples: usize, 
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     times[times.len() / 2]
 }
-
-/// Nominal single-precision peak of the CPU we record benchmarks on (2 cores, AVX-512 with one
-/// FMA unit per core at 2.6 GHz: 2 × 2.6e9 × 16 lanes × 2 flops). Used only for the "% of
-/// peak" column when the machine matches.
-pub const CI_MACHINE_PEAK_GFLOPS: f64 = 166.4;

@@ -2,8 +2,8 @@
 //!
 //! Generic over the element type: `CpuBackend<f32>` trains, `CpuBackend<f64>` is the reference
 //! that tests compare the GPU against and that finite-difference gradient checks run on.
-//! Loops are plain; matrix products go to `matrixmultiply` (faster than the `gemm` crate on the
-//! machines we measured, see BENCHMARKS.md).
+//! Loops are plain; matrix products go to the `gemm` crate (AVX-512 kernels, per-call
+//! threading; chosen over `matrixmultiply` by measurement, see BENCHMARKS.md).
 
 mod rnn;
 
@@ -72,7 +72,7 @@ impl<T: Scalar> CpuBackend<T> {
         CpuBackend { _t: std::marker::PhantomData }
     }
     pub fn describe_static(&self) -> String {
-        format!("cpu ({}, {} threads for matrix products)", T::NAME, gemm_threads())
+        format!("cpu ({}, {} threads for large matrix products)", T::NAME, gemm_threads())
     }
 }
 
@@ -395,9 +395,10 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 }
 
-/// Threads `matrixmultiply` uses (its `MATMUL_NUM_THREADS`, else the physical core count).
+/// Threads the `gemm` crate may use for large products (rayon's pool: `RAYON_NUM_THREADS`, else
+/// the core count); products with fewer than 64 rows run on one thread.
 pub fn gemm_threads() -> usize {
-    std::env::var("MATMUL_NUM_THREADS")
+    std::env::var("RAYON_NUM_THREADS")
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
