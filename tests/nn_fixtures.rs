@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 
 use common::*;
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::backend::{Act, Backend, Cell, Scalar, TensorView};
+use rocp_gpu::backend::{Act, Backend, Cell, TensorView};
 use rocp_gpu::nn::{HostRng, Mlp, Params, ParamsBuilder, Rnn};
 
 type Tensors = BTreeMap<String, (Vec<usize>, Vec<f64>)>;
@@ -163,7 +163,6 @@ fn composed_case<B: Backend>(be: &B, tol: f64) {
     rnn.backward(be, &ps, &x, t, b, &rw, Some(&mask), &dz.reshape(&[1, t, b, h]), Some(&dx));
     check_grads(be, &ps, &fx, "", tol, &format!("summarizer+head [{}]", be.describe()));
     assert_close("summarizer+head: grad x", &tb_to_bt(&down(be, &dx), b, t, inp), &fx["grad.x"].1, tol);
-    let _ = <B::Elem as Scalar>::ONE;
 }
 
 #[test]
