@@ -126,20 +126,7 @@ impl Params {
     /// One classic RK4 step of length `dt`.
     #[inline]
     pub fn rk4(&self, s: &mut [f64; 4], u: f64, dt: f64) {
-        let d = |x: &[f64; 4]| {
-            let q = self.accel(x, u);
-            [x[2], x[3], q[0], q[1]]
-        };
-        let k1 = d(s);
-        let s2 = add(s, &k1, 0.5 * dt);
-        let k2 = d(&s2);
-        let s3 = add(s, &k2, 0.5 * dt);
-        let k3 = d(&s3);
-        let s4 = add(s, &k3, dt);
-        let k4 = d(&s4);
-        for i in 0..4 {
-            s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-        }
+        crate::rk4::rk4_2dof(s, dt, |x| self.accel(x, u));
     }
 
     /// Total mechanical energy (kinetic + gravitational, pole hinge at height 0).
@@ -151,11 +138,6 @@ impl Params {
             + 0.5 * self.i_hinge * s[3] * s[3];
         ke + ml * self.gravity * cos
     }
-}
-
-#[inline]
-fn add(s: &[f64; 4], k: &[f64; 4], h: f64) -> [f64; 4] {
-    [s[0] + h * k[0], s[1] + h * k[1], s[2] + h * k[2], s[3] + h * k[3]]
 }
 
 /// dm_control's `rewards.tolerance` with bounds (0, 0) and the gaussian sigmoid,

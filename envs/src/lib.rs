@@ -30,6 +30,7 @@ pub mod cartpole;
 pub mod pendulum;
 pub mod policy;
 pub mod reacher;
+pub mod rk4;
 pub mod soft_limit;
 pub mod watermaze;
 

@@ -135,20 +135,7 @@ impl ArmParams {
     /// One RK4 step of length `dt`.
     #[inline]
     pub fn rk4(&self, s: &mut [f64; 4], a: &[f64; 2], dt: f64) {
-        let d = |x: &[f64; 4]| {
-            let q = self.accel(x, a);
-            [x[2], x[3], q[0], q[1]]
-        };
-        let k1 = d(s);
-        let s2 = add(s, &k1, 0.5 * dt);
-        let k2 = d(&s2);
-        let s3 = add(s, &k2, 0.5 * dt);
-        let k3 = d(&s3);
-        let s4 = add(s, &k3, dt);
-        let k4 = d(&s4);
-        for i in 0..4 {
-            s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-        }
+        crate::rk4::rk4_2dof(s, dt, |x| self.accel(x, a));
     }
 
     /// Kinetic energy `½ q̇ᵀ M q̇` (the arm has no potential energy in its plane).
@@ -156,11 +143,6 @@ impl ArmParams {
         let (m11, m12, m22) = self.mass_matrix(s[1]);
         0.5 * (m11 * s[2] * s[2] + 2.0 * m12 * s[2] * s[3] + m22 * s[3] * s[3])
     }
-}
-
-#[inline]
-fn add(s: &[f64; 4], k: &[f64; 4], h: f64) -> [f64; 4] {
-    [s[0] + h * k[0], s[1] + h * k[1], s[2] + h * k[2], s[3] + h * k[3]]
 }
 
 /// Fingertip position for joint angles (q1, q2).
