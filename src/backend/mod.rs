@@ -19,6 +19,7 @@ pub mod device;
 pub mod gpu;
 pub mod philox;
 pub mod scalar;
+pub mod view;
 
 pub use device::{DeviceChoice, DeviceKind};
 pub use scalar::Scalar;

@@ -9,49 +9,33 @@ mod rnn;
 
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
+use super::view::{Storage, View};
 use super::{
     copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, RnnBackward,
     RnnForward, RnnShape, Scalar, TensorView, Unary,
 };
 
+/// Host memory shared by views.
+pub type CpuStorage<T> = Arc<RwLock<Vec<T>>>;
+
 /// A view into host memory.
-#[derive(Clone, Debug)]
-pub struct CpuTensor<T> {
-    data: Arc<RwLock<Vec<T>>>,
-    offset: usize,
-    shape: Vec<usize>,
-}
+pub type CpuTensor<T> = View<CpuStorage<T>>;
 
-impl<T: Scalar> TensorView for CpuTensor<T> {
-    fn shape(&self) -> &[usize] {
-        &self.shape
-    }
-    fn offset(&self) -> usize {
-        self.offset
-    }
-    fn reshape(&self, shape: &[usize]) -> Self {
-        assert_eq!(shape.iter().product::<usize>(), self.len(), "reshape {:?} -> {shape:?}", self.shape);
-        CpuTensor { data: self.data.clone(), offset: self.offset, shape: shape.to_vec() }
-    }
-    fn sub(&self, start: usize, shape: &[usize]) -> Self {
-        let n: usize = shape.iter().product();
-        assert!(start + n <= self.len(), "sub view [{start}, {}) outside {:?}", start + n, self.shape);
-        CpuTensor { data: self.data.clone(), offset: self.offset + start, shape: shape.to_vec() }
-    }
-    fn same_storage(&self, other: &Self) -> bool {
-        Arc::ptr_eq(&self.data, &other.data)
+impl<T> Storage for CpuStorage<T> {
+    fn same(&self, other: &Self) -> bool {
+        Arc::ptr_eq(self, other)
     }
 }
 
-impl<T: Scalar> CpuTensor<T> {
+impl<T: Scalar> View<CpuStorage<T>> {
     fn range(&self) -> std::ops::Range<usize> {
         self.offset..self.offset + self.len()
     }
     fn r(&self) -> RwLockReadGuard<'_, Vec<T>> {
-        self.data.try_read().expect("tensor is being written by the same op (aliasing)")
+        self.storage.try_read().expect("tensor is being written by the same op (aliasing)")
     }
     fn w(&self) -> RwLockWriteGuard<'_, Vec<T>> {
-        self.data.try_write().expect("tensor is being read by the same op (aliasing)")
+        self.storage.try_write().expect("tensor is being read by the same op (aliasing)")
     }
 }
 
@@ -94,12 +78,12 @@ impl<T: Scalar> Backend for CpuBackend<T> {
 
     fn zeros(&self, shape: &[usize]) -> CpuTensor<T> {
         let n = shape.iter().product();
-        CpuTensor { data: Arc::new(RwLock::new(vec![T::ZERO; n])), offset: 0, shape: shape.to_vec() }
+        View::new(Arc::new(RwLock::new(vec![T::ZERO; n])), shape)
     }
 
     fn from_host(&self, data: &[T], shape: &[usize]) -> CpuTensor<T> {
         assert_eq!(data.len(), shape.iter().product::<usize>(), "from_host: {} values for shape {shape:?}", data.len());
-        CpuTensor { data: Arc::new(RwLock::new(data.to_vec())), offset: 0, shape: shape.to_vec() }
+        View::new(Arc::new(RwLock::new(data.to_vec())), shape)
     }
 
     fn write(&self, t: &CpuTensor<T>, data: &[T]) {

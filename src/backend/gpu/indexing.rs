@@ -55,7 +55,7 @@ pub(super) fn gather_rows(be: &GpuBackend, src: &GpuTensor, idx: &[u32], out: &G
     }
     let idx_t = be.zeros(&[idx.len()]);
     be.submit_pending(None);
-    be.queue.write_buffer(&idx_t.buf.buffer, 0, bytemuck::cast_slice(idx));
+    be.queue.write_buffer(&idx_t.storage.buffer, 0, bytemuck::cast_slice(idx));
     let p = Params {
         rows: idx.len() as u32,
         ncols: c as u32,

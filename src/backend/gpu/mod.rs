@@ -30,6 +30,7 @@ use std::sync::Arc;
 use anyhow::{anyhow, bail, Result};
 
 use super::device::describe_adapter;
+use super::view::{Storage, View};
 use super::{AdamStep, Backend, Binary, Gemm, RnnBackward, RnnForward, RnnShape, TensorView, Unary};
 
 pub use gemm::GemmVariant;
@@ -56,35 +57,15 @@ pub struct GpuBuf {
 }
 
 /// A view into a device buffer.
-#[derive(Clone, Debug)]
-pub struct GpuTensor {
-    buf: Arc<GpuBuf>,
-    offset: usize,
-    shape: Vec<usize>,
-}
+pub type GpuTensor = View<Arc<GpuBuf>>;
 
-impl TensorView for GpuTensor {
-    fn shape(&self) -> &[usize] {
-        &self.shape
-    }
-    fn offset(&self) -> usize {
-        self.offset
-    }
-    fn reshape(&self, shape: &[usize]) -> Self {
-        assert_eq!(shape.iter().product::<usize>(), self.len(), "reshape {:?} -> {shape:?}", self.shape);
-        GpuTensor { buf: self.buf.clone(), offset: self.offset, shape: shape.to_vec() }
-    }
-    fn sub(&self, start: usize, shape: &[usize]) -> Self {
-        let n: usize = shape.iter().product();
-        assert!(start + n <= self.len(), "sub view [{start}, {}) outside {:?}", start + n, self.shape);
-        GpuTensor { buf: self.buf.clone(), offset: self.offset + start, shape: shape.to_vec() }
-    }
-    fn same_storage(&self, other: &Self) -> bool {
-        self.buf.id == other.buf.id
+impl Storage for Arc<GpuBuf> {
+    fn same(&self, other: &Self) -> bool {
+        self.id == other.id
     }
 }
 
-impl GpuTensor {
+impl View<Arc<GpuBuf>> {
     fn off(&self) -> u32 {
         self.offset as u32
     }
@@ -177,7 +158,7 @@ impl GpuBackend {
                 usage: wgpu::BufferUsages::STORAGE,
                 mapped_at_creation: false,
             });
-            GpuTensor { buf: Arc::new(GpuBuf { buffer, id: u64::MAX - id }), offset: 0, shape: vec![4] }
+            View::new(Arc::new(GpuBuf { buffer, id: u64::MAX - id }), &[4])
         };
         let (dummy, dummy2, dummy3) = (dummy(0), dummy(1), dummy(2));
         Ok(GpuBackend {
@@ -305,7 +286,7 @@ impl GpuBackend {
             key.entry
         );
         let k = self.kernel(key);
-        let ids: Vec<u64> = bufs.iter().map(|t| t.buf.id).collect();
+        let ids: Vec<u64> = bufs.iter().map(|t| t.storage.id).collect();
         let cache_key = (k.id, ids);
         let bind_group = {
             let mut cache = self.bind_groups.borrow_mut();
@@ -320,7 +301,7 @@ impl GpuBackend {
                         .enumerate()
                         .map(|(i, t)| wgpu::BindGroupEntry {
                             binding: i as u32,
-                            resource: t.buf.buffer.as_entire_binding(),
+                            resource: t.storage.buffer.as_entire_binding(),
                         })
                         .collect();
                     self.device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -402,7 +383,7 @@ impl Backend for GpuBackend {
     fn zeros(&self, shape: &[usize]) -> GpuTensor {
         let n: usize = shape.iter().product();
         // New buffers are zero-initialised by wgpu.
-        GpuTensor { buf: self.alloc(n), offset: 0, shape: shape.to_vec() }
+        View::new(self.alloc(n), shape)
     }
 
     fn from_host(&self, data: &[f32], shape: &[usize]) -> GpuTensor {
@@ -420,7 +401,7 @@ impl Backend for GpuBackend {
         // queue.write_buffer lands before the *next* submission, so earlier recorded work that
         // may read this buffer must be submitted first to keep program order.
         self.submit_pending(None);
-        self.queue.write_buffer(&t.buf.buffer, (t.offset * 4) as u64, bytemuck::cast_slice(data));
+        self.queue.write_buffer(&t.storage.buffer, (t.offset * 4) as u64, bytemuck::cast_slice(data));
     }
 
     fn read(&self, t: &GpuTensor) -> Vec<f32> {
@@ -434,7 +415,7 @@ impl Backend for GpuBackend {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        self.submit_pending(Some((&t.buf.buffer, &staging, (t.offset * 4) as u64, bytes)));
+        self.submit_pending(Some((&t.storage.buffer, &staging, (t.offset * 4) as u64, bytes)));
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -465,9 +446,9 @@ impl Backend for GpuBackend {
             return;
         }
         self.pending.borrow_mut().push(Cmd::Copy {
-            src: src.buf.clone(),
+            src: src.storage.clone(),
             src_off: (src.offset * 4) as u64,
-            dst: dst.buf.clone(),
+            dst: dst.storage.clone(),
             dst_off: (dst.offset * 4) as u64,
             bytes: (src.len() * 4) as u64,
         });
