@@ -39,7 +39,7 @@ fn fd_check(
         be.write(&ps.values, &all);
         let err = rel_err(g, &fd);
         worst = worst.max(err);
-        assert!(err < 1e-6, "{what}: {} analytic vs finite differences: relative error {err:.2e}", e.name);
+        assert!(agrees(g, &fd), "{what}: {} analytic vs finite differences: relative error {err:.2e}", e.name);
     }
     if let Some((x, gx)) = analytic_x {
         let xv = be.read(x);
@@ -55,9 +55,18 @@ fn fd_check(
         }
         be.write(x, &xv);
         let err = rel_err(&gx, &fd);
-        assert!(err < 1e-6, "{what}: input gradient relative error {err:.2e}");
+        assert!(agrees(&gx, &fd), "{what}: input gradient relative error {err:.2e}");
     }
     eprintln!("{what}: worst parameter relative error {worst:.2e}");
+}
+
+/// ‖g − fd‖ ≤ 1e-6·‖fd‖ + 1e-8·√n: relative, with a floor for the central difference's own
+/// absolute error (about 1e-10 per element at eps = 1e-6), which dominates for tensors whose
+/// gradient is small (a layer-0 recurrent weight behind a head can have ‖g‖ ≈ 5e-4).
+fn agrees(g: &[f64], fd: &[f64]) -> bool {
+    let diff = g.iter().zip(fd).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+    let norm = fd.iter().map(|v| v * v).sum::<f64>().sqrt();
+    diff <= 1e-6 * norm + 1e-8 * (g.len() as f64).sqrt()
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
