@@ -1,6 +1,9 @@
 //! rocp-gpu: recurrent off-policy RL whose network math runs on a small backend interface
 //! with two executors: WGSL compute kernels through wgpu, and a native CPU reference.
+pub mod algo;
 pub mod backend;
 pub mod bench;
 pub mod info;
 pub mod nn;
+pub mod replay;
+pub mod train;

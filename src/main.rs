@@ -15,6 +15,33 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train an agent (the paper's defaults for the algorithm and environment unless a config
+    /// file or --set says otherwise). Writes config.toml and progress.csv to --out.
+    Train {
+        /// ddpg, td3, sac, rdpg, rtd3, rsac, rsac-share
+        #[arg(long)]
+        algo: Option<String>,
+        /// environment id (see `rocp-gpu envs`)
+        #[arg(long)]
+        env: Option<String>,
+        /// TOML file with any of the config keys (README lists them)
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
+        /// total environment steps
+        #[arg(long)]
+        steps: Option<u64>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// auto, gpu, cpu or software
+        #[arg(long)]
+        device: Option<String>,
+        /// run directory (default runs/ENV/ALGO/seed-N)
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+        /// override a config key: --set key=value (repeatable)
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+    },
     /// List every GPU adapter (backend, type, driver, limits, features) and the device `auto` picks.
     Info,
     /// List the environments (id, observation and action sizes, episode length, description),
@@ -81,8 +108,64 @@ enum BenchWhat {
     },
 }
 
+fn train(
+    algo: Option<String>,
+    env: Option<String>,
+    config: Option<std::path::PathBuf>,
+    steps: Option<u64>,
+    seed: Option<u64>,
+    device: Option<String>,
+    out: Option<std::path::PathBuf>,
+    mut sets: Vec<String>,
+) -> anyhow::Result<()> {
+    use rocp_gpu::backend::{device as dev, Backend, DeviceChoice, DeviceKind};
+    for (k, v) in [
+        ("steps", steps.map(|v| v.to_string())),
+        ("seed", seed.map(|v| v.to_string())),
+        ("device", device.map(|d| format!("\"{d}\""))),
+    ] {
+        if let Some(v) = v {
+            sets.push(format!("{k}={v}"));
+        }
+    }
+    let cfg = rocp_gpu::train::Config::resolve(algo.as_deref(), env.as_deref(), config.as_deref(), &sets)?;
+    let out =
+        out.unwrap_or_else(|| std::path::PathBuf::from(format!("runs/{}/{}/seed-{}", cfg.env, cfg.algo, cfg.seed)));
+    let choice: DeviceChoice = cfg.device.parse()?;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let outcome = match dev::resolve(choice)? {
+        DeviceKind::Cpu => {
+            let be = rocp_gpu::backend::cpu::CpuBackend::<f32>::new();
+            eprintln!("device: {}", be.describe());
+            rocp_gpu::train::train(&be, &cfg, Some(&out), tty)?
+        }
+        DeviceKind::Wgpu(adapter) => {
+            let be = rocp_gpu::backend::gpu::GpuBackend::new(&adapter)?;
+            eprintln!("device: {}", be.describe());
+            rocp_gpu::train::train(&be, &cfg, Some(&out), tty)?
+        }
+    };
+    if let Some(r) = outcome.records.last() {
+        println!(
+            "{} on {}: {} steps, final eval return {:.2} (min {:.2}, max {:.2}), {:.1} s; records in {}",
+            cfg.algo,
+            cfg.env,
+            r.step,
+            r.eval_return_mean,
+            r.eval_return_min,
+            r.eval_return_max,
+            r.wall_s,
+            out.display()
+        );
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Train { algo, env, config, steps, seed, device, out, sets } => {
+            train(algo, env, config, steps, seed, device, out, sets)?
+        }
         Command::Info => print!("{}", rocp_gpu::info::report()),
         Command::Envs { what: None } => print!("{}", rocp_envs::envs_table()),
         Command::Envs { what: Some(EnvsWhat::Render { env, policy, seed, out }) } => {

@@ -33,6 +33,15 @@ impl HostRng {
     pub fn symmetric(&mut self, a: f64) -> f64 {
         a * (2.0 * self.unit() - 1.0)
     }
+    /// Standard normal (Box–Muller on two draws).
+    pub fn normal(&mut self) -> f64 {
+        let (u1, u2) = (self.unit(), self.unit());
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+    /// The generator's position (for checkpoints): key and counter.
+    pub fn position(&self) -> (u64, u64, usize) {
+        (self.key, self.counter, self.used)
+    }
     /// A generator for a named sub-stream (independent of draw order elsewhere).
     pub fn fork(&mut self, tag: u64) -> HostRng {
         HostRng::new(self.key.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ tag.wrapping_add(self.next_u32() as u64))

@@ -1,0 +1,297 @@
+//! The update rules on tiny fixed batches, checked against values computed independently here
+//! (plain f64 MLP evaluation of the agent's own weights): targets, twin-min, masks, the α step,
+//! RSAC-Share's gradient routing; and the wgpu backend against the CPU backend from identical
+//! weights and batches.
+
+mod common;
+
+use std::collections::BTreeMap;
+
+use common::*;
+use rocp_gpu::algo::{Agent, AgentConfig};
+use rocp_gpu::backend::cpu::CpuBackend;
+use rocp_gpu::backend::Backend;
+use rocp_gpu::replay::Batch;
+
+type Be = CpuBackend<f64>;
+type Weights = BTreeMap<String, (Vec<usize>, Vec<f64>)>;
+
+fn small(id: &str) -> AgentConfig {
+    let mut c = AgentConfig::paper(id).unwrap();
+    c.mlp_hidden = vec![8, 8];
+    c.rnn_hidden = 6;
+    c.rnn_layers = 2;
+    c
+}
+
+fn weights<B: Backend>(be: &B, agent: &Agent<B>, role: &str) -> Weights {
+    agent.params().into_iter().find(|(r, _)| *r == role).unwrap_or_else(|| panic!("no {role}")).1.to_host(be)
+}
+
+/// Module `m` of an MLP laid out as nn.Sequential (`0.weight`, `2.weight`, ...), ReLU between
+/// layers, evaluated on one input row.
+fn mlp(w: &Weights, m: usize, x: &[f64], tanh_out: bool) -> Vec<f64> {
+    let mut h = x.to_vec();
+    let layers = w.keys().filter(|k| k.ends_with(".weight")).count();
+    for l in 0..layers {
+        let (ws, wv) = &w[&format!("{}.weight", 2 * l)];
+        let (_, bv) = &w[&format!("{}.bias", 2 * l)];
+        let (o, i) = (ws[1], ws[2]);
+        let mut y = vec![0.0; o];
+        for r in 0..o {
+            y[r] = bv[m * o + r] + (0..i).map(|c| wv[m * o * i + r * i + c] * h[c]).sum::<f64>();
+            if l + 1 < layers {
+                y[r] = y[r].max(0.0);
+            } else if tanh_out {
+                y[r] = y[r].tanh();
+            }
+        }
+        h = y;
+    }
+    h
+}
+
+/// A transition batch (T = 1) of `b` random transitions, some terminal.
+fn transitions(rng: &mut Rng, b: usize, od: usize, ad: usize) -> Batch {
+    Batch {
+        t: 1,
+        b,
+        obs: rng.vec(2 * b * od).iter().map(|&x| x as f32).collect(),
+        act: rng.vec(b * ad).iter().map(|&x| x as f32).collect(),
+        rew: rng.vec(b).iter().map(|&x| x as f32).collect(),
+        done: (0..b).map(|i| (i % 3 == 0) as u8 as f32).collect(),
+        mask: vec![1.0; b],
+    }
+}
+
+fn row(v: &[f32], i: usize, w: usize) -> Vec<f64> {
+    v[i * w..(i + 1) * w].iter().map(|&x| x as f64).collect()
+}
+
+#[test]
+fn ddpg_and_td3_targets_match_hand_computation() {
+    let be = Be::new();
+    let mut rng = Rng::fresh("targets");
+    let (od, ad, b) = (3, 2, 6);
+    for id in ["ddpg", "td3"] {
+        let mut cfg = small(id);
+        cfg.target_noise = 0.0; // TD3 smoothing off: the target is the twin minimum itself
+        let mut agent = Agent::new(&be, cfg.clone(), od, ad, 1, b, rng.next_u64());
+        let batch = transitions(&mut rng, b, od, ad);
+        let (actor_t, critic_t, critic) = (
+            weights(&be, &agent, "actor_target"),
+            weights(&be, &agent, "critic_target"),
+            weights(&be, &agent, "critic"),
+        );
+        let nq = cfg.critics();
+        let (mut loss, mut qmean) = (vec![0.0; nq], 0.0);
+        for i in 0..b {
+            let s = row(&batch.obs, i, od);
+            let s2 = row(&batch.obs, b + i, od);
+            let a = row(&batch.act, i, ad);
+            let a2 = mlp(&actor_t, 0, &s2, true);
+            let qn = (0..nq)
+                .map(|k| mlp(&critic_t, k, &[s2.clone(), a2.clone()].concat(), false)[0])
+                .fold(f64::INFINITY, f64::min);
+            let y = batch.rew[i] as f64 + cfg.gamma * (1.0 - batch.done[i] as f64) * qn;
+            for k in 0..nq {
+                let q = mlp(&critic, k, &[s.clone(), a.clone()].concat(), false)[0];
+                loss[k] += (q - y).powi(2) / b as f64;
+                if k == 0 {
+                    qmean += q / b as f64;
+                }
+            }
+        }
+        let st = agent.update(&be, &batch).unwrap();
+        assert!(
+            (st.qf1_loss - loss[0]).abs() < 1e-10 * loss[0].max(1.0),
+            "{id}: qf1 loss {} vs {}",
+            st.qf1_loss,
+            loss[0]
+        );
+        assert!((st.qf1_values - qmean).abs() < 1e-10, "{id}: q values");
+        if nq == 2 {
+            assert!((st.qf2_loss.unwrap() - loss[1]).abs() < 1e-10 * loss[1].max(1.0), "{id}: qf2 loss");
+            // policy delay 2: no actor step on the first update, one on the second
+            assert!(st.actor_loss.is_none(), "td3 must delay its first actor step");
+            assert!(agent.update(&be, &batch).unwrap().actor_loss.is_some());
+        } else {
+            assert!(st.actor_loss.is_some());
+        }
+    }
+}
+
+#[test]
+fn td3_target_smoothing_is_clipped() {
+    // With huge target noise, the clipped noise is ±0.5 and actions stay in [-1, 1], so the
+    // target lies between the twin-min Q' of the clipped extremes.
+    let be = Be::new();
+    let mut rng = Rng::fresh("smoothing");
+    let (od, ad, b) = (2, 1, 4);
+    let mut cfg = small("td3");
+    cfg.target_noise = 1e6;
+    let mut agent = Agent::new(&be, cfg.clone(), od, ad, 1, b, rng.next_u64());
+    let batch = transitions(&mut rng, b, od, ad);
+    let (actor_t, critic_t, critic) =
+        (weights(&be, &agent, "actor_target"), weights(&be, &agent, "critic_target"), weights(&be, &agent, "critic"));
+    // the loss is a function of y only; enumerate both signs of the clipped noise per row
+    let mut candidates = vec![0.0f64];
+    for i in 0..b {
+        let s = row(&batch.obs, i, od);
+        let s2 = row(&batch.obs, b + i, od);
+        let mu = mlp(&actor_t, 0, &s2, true)[0];
+        let q = mlp(&critic, 0, &[s.clone(), row(&batch.act, i, ad)].concat(), false)[0];
+        let ys: Vec<f64> = [-0.5, 0.5]
+            .iter()
+            .map(|e| {
+                let a2 = (mu + e).clamp(-1.0, 1.0);
+                let qn = (0..2)
+                    .map(|k| mlp(&critic_t, k, &[s2.clone(), vec![a2]].concat(), false)[0])
+                    .fold(f64::INFINITY, f64::min);
+                batch.rew[i] as f64 + cfg.gamma * (1.0 - batch.done[i] as f64) * qn
+            })
+            .collect();
+        candidates = candidates.iter().flat_map(|c| ys.iter().map(move |y| c + (q - y).powi(2) / b as f64)).collect();
+    }
+    let st = agent.update(&be, &batch).unwrap();
+    assert!(
+        candidates.iter().any(|c| (c - st.qf1_loss).abs() < 1e-10),
+        "qf1 loss {} not among {candidates:?}",
+        st.qf1_loss
+    );
+}
+
+#[test]
+fn sac_alpha_takes_one_adam_step_on_the_entropy_gap() {
+    let be = Be::new();
+    let mut rng = Rng::fresh("alpha");
+    let (od, ad, b) = (3, 2, 8);
+    let cfg = small("sac");
+    let mut agent = Agent::new(&be, cfg.clone(), od, ad, 1, b, rng.next_u64());
+    let st = agent.update(&be, &transitions(&mut rng, b, od, ad)).unwrap();
+    // ∂L/∂log α = E[−log π] − H̄ = entropy + |A|; Adam's first step is lr·g/(|g| + eps)
+    let g = st.entropy.unwrap() + ad as f64;
+    let want = -cfg.lr * g / (g.abs() + 1e-8);
+    assert!((agent.log_alpha - want).abs() < 1e-12, "log alpha {} vs {want}", agent.log_alpha);
+    assert!((st.alpha.unwrap() - want.exp()).abs() < 1e-12);
+    assert!((st.alpha_loss.unwrap() - 0.0).abs() < 1e-12, "α loss uses the pre-update log α = 0");
+}
+
+/// Two episodes of lengths `t` and `short`, padded; `garbage` fills the padding.
+fn episodes(rng: &mut Rng, t: usize, short: usize, od: usize, ad: usize, garbage: f32) -> Batch {
+    let b = 2;
+    let mut bt = Batch {
+        t,
+        b,
+        obs: rng.vec((t + 1) * b * od).iter().map(|&x| x as f32).collect(),
+        act: rng.vec(t * b * ad).iter().map(|&x| x as f32).collect(),
+        rew: rng.vec(t * b).iter().map(|&x| x as f32).collect(),
+        done: vec![0.0; t * b],
+        mask: vec![1.0; t * b],
+    };
+    for s in 0..t {
+        if s >= short {
+            bt.mask[s * b + 1] = 0.0;
+            bt.rew[s * b + 1] = garbage;
+            bt.done[s * b + 1] = garbage;
+            for d in 0..ad {
+                bt.act[(s * b + 1) * ad + d] = garbage;
+            }
+        }
+        if s > short {
+            for d in 0..od {
+                bt.obs[(s * b + 1) * od + d] = garbage;
+            }
+        }
+    }
+    bt.obs.iter_mut().skip(((t) * b + 1) * od).take(od).for_each(|x| {
+        if short < t {
+            *x = garbage
+        }
+    });
+    bt
+}
+
+#[test]
+fn padding_never_reaches_an_update() {
+    let be = Be::new();
+    let mut rng = Rng::fresh("masks");
+    let (od, ad, t) = (2, 1, 5);
+    for id in ["rdpg", "rtd3", "rsac", "rsac-share"] {
+        let seed = rng.next_u64();
+        let data_seed = rng.next_u64();
+        let run = |garbage: f32| {
+            let mut agent = Agent::new(&be, small(id), od, ad, t, 2, seed);
+            let batch = episodes(&mut Rng::seeded(data_seed), t, 2, od, ad, garbage);
+            let mut stats = vec![];
+            for _ in 0..2 {
+                let s = agent.update(&be, &batch).unwrap();
+                stats.push((s.qf1_loss, s.qf1_values, s.actor_loss, s.alpha));
+            }
+            let w: Vec<Vec<f64>> = agent.params().iter().map(|(_, p)| down(&be, &p.values)).collect();
+            (stats, w)
+        };
+        let (a, wa) = run(0.0);
+        let (b, wb) = run(1e3);
+        assert_eq!(a, b, "{id}: padded values changed the update statistics");
+        assert_eq!(wa, wb, "{id}: padded values changed the parameters");
+    }
+}
+
+fn summarizer_values<B: Backend>(be: &B, agent: &Agent<B>, role: &str) -> Vec<f64> {
+    agent.params().into_iter().find(|(r, _)| *r == role).map(|(_, p)| down(be, &p.values)).unwrap()
+}
+
+#[test]
+fn rsac_share_trains_its_summarizer_with_the_critic_losses_only() {
+    let be = Be::new();
+    let mut rng = Rng::fresh("routing");
+    let (od, ad, t) = (2, 1, 4);
+    let batch = episodes(&mut rng, t, 3, od, ad, 0.0);
+    for (id, role, actor_reaches) in [("rsac-share", "summarizer", false), ("rsac", "actor_summarizer", true)] {
+        let seed = rng.next_u64();
+        let mut full = Agent::new(&be, small(id), od, ad, t, 2, seed);
+        let mut critic_only = Agent::new(&be, small(id), od, ad, t, 2, seed);
+        full.update_with(&be, &batch, true).unwrap();
+        critic_only.update_with(&be, &batch, false).unwrap();
+        let (f, c) = (summarizer_values(&be, &full, role), summarizer_values(&be, &critic_only, role));
+        assert_eq!(f != c, actor_reaches, "{id}: does the actor loss reach the {role}? expected {actor_reaches}");
+        // and the actor head itself did learn in the full update
+        assert_ne!(summarizer_values(&be, &full, "actor"), summarizer_values(&be, &critic_only, "actor"));
+    }
+}
+
+fn first_updates<B: Backend>(be: &B, id: &str, seed: u64, data_seed: u64) -> Vec<Vec<f64>> {
+    let (od, ad, t) = (3, 1, 6);
+    let mut agent = Agent::new(be, small(id), od, ad, t, 2, seed);
+    let mut rng = Rng::seeded(data_seed);
+    (0..3)
+        .map(|_| {
+            let s = agent.update(be, &episodes(&mut rng, t, 4, od, ad, 0.0)).unwrap();
+            vec![
+                s.qf1_loss,
+                s.qf2_loss.unwrap_or(0.0),
+                s.qf1_values,
+                s.actor_loss.unwrap_or(0.0),
+                s.alpha.unwrap_or(0.0),
+            ]
+        })
+        .collect()
+}
+
+#[test]
+fn wgpu_first_updates_match_cpu() {
+    let gpu = test_gpu();
+    let mut rng = Rng::fresh("agent parity");
+    for id in ["rsac", "rtd3", "rsac-share", "sac"] {
+        let (seed, ds) = (rng.next_u64(), rng.next_u64());
+        let want = first_updates(&Be::new(), id, seed, ds);
+        let got32 = first_updates(&CpuBackend::<f32>::new(), id, seed, ds);
+        let got = first_updates(&gpu, id, seed, ds);
+        for u in 0..3 {
+            // f32 networks from the same weights: losses agree to ~1e-5 relative
+            assert_close(&format!("{id} update {u} cpu f32"), &got32[u], &want[u], 1e-4);
+            assert_close(&format!("{id} update {u} wgpu"), &got[u], &want[u], 1e-4);
+        }
+    }
+}
