@@ -90,6 +90,21 @@ enum BenchWhat {
         #[arg(long)]
         cpu_only: bool,
     },
+    /// One gradient update of every agent at the paper's size (T=200 and, for RSAC, T=50), on
+    /// the CPU backend and every hardware adapter, against PyTorch's figures.
+    Update {
+        #[arg(long, default_value_t = 3)]
+        samples: usize,
+        /// Algorithms to time (default: all seven).
+        #[arg(long, value_delimiter = ',')]
+        algos: Vec<String>,
+        /// Also time software adapters (lavapipe: minutes per agent at this size).
+        #[arg(long)]
+        software: bool,
+        /// Skip the CPU backend.
+        #[arg(long)]
+        no_cpu: bool,
+    },
     /// Single-thread environment steps per second, every environment (random actions).
     Envs {
         /// Seconds of stepping per environment and repeat.
@@ -185,6 +200,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             BenchWhat::Rnn { samples, cells, cpu_only } => {
                 let cells = cells.iter().map(|c| parse_cell(c)).collect::<anyhow::Result<Vec<_>>>()?;
                 print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only)?));
+            }
+            BenchWhat::Update { samples, algos, software, no_cpu } => {
+                print!("{}", bench::update::table(&bench::update::run(samples.max(1), &algos, software, !no_cpu)?));
             }
             BenchWhat::Envs { seconds } => print!("{}", rocp_envs::bench_table(&rocp_envs::bench_envs(seconds))),
             BenchWhat::Kernels { samples, all_kernels } => {

@@ -3,6 +3,7 @@
 
 pub mod kernels;
 pub mod rnn;
+pub mod update;
 
 use std::time::Instant;
 
