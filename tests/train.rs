@@ -1,0 +1,158 @@
+//! The training loop end to end: configs, errors, learning on the CPU backend (small networks,
+//! CI-sized budgets; thresholds set from measured runs, see RESULTS.md), every agent running,
+//! the wgpu path, divergence detection.
+
+mod common;
+
+use rocp_gpu::backend::cpu::CpuBackend;
+use rocp_gpu::train::{train, Config};
+
+fn cfg(algo: &str, env: &str, sets: &[&str]) -> Config {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    Config::resolve(Some(algo), Some(env), None, &sets).unwrap()
+}
+
+#[test]
+fn every_paper_config_resolves() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut n = 0;
+    for env_dir in std::fs::read_dir(&dir).unwrap() {
+        for f in std::fs::read_dir(env_dir.unwrap().path()).unwrap() {
+            let p = f.unwrap().path();
+            let c = Config::resolve(None, None, Some(&p), &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert_eq!(p.parent().unwrap().file_name().unwrap().to_str().unwrap(), c.env, "{}", p.display());
+            n += 1;
+        }
+    }
+    assert!(n >= 90, "expected one config per paper experiment, found {n}");
+}
+
+#[test]
+fn bad_configs_are_clear_errors() {
+    let err = |a: &str, e: &str, sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        Config::resolve(Some(a), Some(e), None, &sets).unwrap_err().to_string()
+    };
+    let e = err("sac", "pendulum", &["lerning_rate=1"]);
+    assert!(e.contains("lerning_rate") && e.contains("warmup_steps") && e.contains("valid keys"), "{e}");
+    let e = err("sax", "pendulum", &[]);
+    assert!(e.contains("sax") && e.contains("rsac-share"), "{e}");
+    let e = err("sac", "pendulm", &[]);
+    assert!(e.contains("pendulm") && e.contains("watermaze"), "{e}");
+    let e = err("sac", "pendulum", &["gamma=2"]);
+    assert!(e.contains("gamma"), "{e}");
+    let e = err("sac", "pendulum", &["cell=\"lstn\""]);
+    assert!(e.contains("lstn") || e.contains("cell"), "{e}");
+    let e = err("sac", "pendulum", &["device=\"tpu\""]);
+    assert!(e.contains("tpu") && e.contains("software"), "{e}");
+    let e = err("sac", "pendulum", &["steps"]);
+    assert!(e.contains("key=value"), "{e}");
+    // defaults are the paper's
+    let c = cfg("rsac", "watermaze", &[]);
+    assert_eq!(
+        (c.steps, c.warmup_steps, c.batch_size, c.buffer_capacity, c.rnn_hidden),
+        (500_000, 10_000, 10, 5000, 256)
+    );
+    let c = cfg("td3", "pendulum", &[]);
+    assert_eq!((c.steps, c.warmup_steps, c.batch_size, c.buffer_capacity), (100_000, 1_000, 100, 1_000_000));
+    assert_eq!((c.target_noise, c.target_noise_clip, c.policy_delay), (0.2, 0.5, 2));
+}
+
+/// Best evaluation mean of a run.
+fn best(c: &Config) -> f64 {
+    let out = train(&CpuBackend::<f32>::new(), c, None, false).unwrap();
+    out.records.iter().map(|r| r.eval_return_mean).fold(f64::NEG_INFINITY, f64::max)
+}
+
+#[test]
+fn sac_learns_pendulum() {
+    // measured: -150 after 7000 steps (seed 0, 64x64 MLPs); random policy about -1250
+    let c = cfg("sac", "pendulum", &["steps=10000", "mlp_hidden=[64,64]", "eval_episodes=5"]);
+    let b = best(&c);
+    assert!(b >= -300.0, "SAC on pendulum reached only {b}");
+}
+
+#[test]
+fn td3_learns_pendulum() {
+    // measured: -157 after 9000 steps (seed 0, 64x64 MLPs)
+    let c = cfg("td3", "pendulum", &["steps=12000", "mlp_hidden=[64,64]", "eval_episodes=5"]);
+    let b = best(&c);
+    assert!(b >= -300.0, "TD3 on pendulum reached only {b}");
+}
+
+#[test]
+fn every_agent_and_cell_runs_end_to_end() {
+    let dir = std::env::temp_dir().join(format!("rocp-train-{}", std::process::id()));
+    for (algo, env, extra) in [
+        ("ddpg", "pendulum", ""),
+        ("rdpg", "pendulum-p", ""),
+        ("rtd3", "cartpole-balance-v", ""),
+        ("rsac", "reacher-pomdp", "prev_action=true"),
+        ("rsac-share", "watermaze", ""),
+        ("rsac", "pendulum-v", "cell=\"gru\""),
+        ("rsac", "push-r-bump", "cell=\"vrnn\""),
+    ] {
+        let mut sets = vec![
+            "steps=300",
+            "warmup_steps=150",
+            "eval_every=150",
+            "eval_episodes=1",
+            "mlp_hidden=[16,16]",
+            "rnn_hidden=8",
+            "rnn_layers=1",
+            "batch_size=4",
+        ];
+        if !extra.is_empty() {
+            sets.push(extra);
+        }
+        let c = cfg(algo, env, &sets);
+        let out_dir = dir.join(format!("{algo}-{env}"));
+        let out = train(&CpuBackend::<f32>::new(), &c, Some(&out_dir), false)
+            .unwrap_or_else(|e| panic!("{algo} on {env}: {e}"));
+        assert_eq!(out.records.len(), 2, "{algo} on {env}");
+        let last = out.records.last().unwrap();
+        assert_eq!(last.step, 300);
+        // updates start after the warm-up once an episode is stored (200-step episodes: at step 200)
+        assert!((100..=151).contains(&last.updates), "{algo} on {env}: {} updates", last.updates);
+        assert!(last.qf1_loss.unwrap().is_finite() && last.eval_return_mean.is_finite());
+        let csv = std::fs::read_to_string(out_dir.join("progress.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 3, "{algo} on {env}: header + 2 rows");
+        let saved = Config::resolve(None, None, Some(&out_dir.join("config.toml")), &[]).unwrap();
+        assert_eq!(saved, c, "config.toml reproduces the run's config");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn short_rsac_run_on_the_software_adapter() {
+    let gpu = common::test_gpu();
+    let c = cfg(
+        "rsac",
+        "pendulum-p",
+        &[
+            "steps=260",
+            "warmup_steps=200",
+            "eval_every=130",
+            "eval_episodes=1",
+            "mlp_hidden=[16,16]",
+            "rnn_hidden=8",
+            "rnn_layers=1",
+            "batch_size=2",
+        ],
+    );
+    let out = train(&gpu, &c, None, false).unwrap();
+    let last = out.records.last().unwrap();
+    assert_eq!((last.step, last.updates), (260, 60));
+    assert!(last.qf1_loss.unwrap().is_finite() && last.alpha.unwrap() > 0.0);
+}
+
+#[test]
+fn divergence_stops_with_a_message() {
+    let c =
+        cfg("sac", "pendulum", &["steps=3000", "warmup_steps=100", "lr=1e12", "mlp_hidden=[16,16]", "eval_every=500"]);
+    let e = match train(&CpuBackend::<f32>::new(), &c, None, false) {
+        Ok(_) => panic!("lr = 1e12 should diverge"),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("diverged") && (e.contains("loss") || e.contains("parameters")), "{e}");
+}
