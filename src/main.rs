@@ -42,6 +42,11 @@ enum Command {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
     },
+    /// Export a run's metrics (metrics.mcap) as one CSV per channel, for pandas users.
+    Export {
+        #[command(subcommand)]
+        what: ExportWhat,
+    },
     /// List every GPU adapter (backend, type, driver, limits, features) and the device `auto` picks.
     Info,
     /// List the environments (id, observation and action sizes, episode length, description),
@@ -55,6 +60,12 @@ enum Command {
         #[command(subcommand)]
         what: BenchWhat,
     },
+}
+
+#[derive(Subcommand)]
+enum ExportWhat {
+    /// RUN_DIR/metrics.mcap -> RUN_DIR/{train_episode,eval,update,perf}.csv
+    Csv { run_dir: std::path::PathBuf },
 }
 
 #[derive(Subcommand)]
@@ -180,6 +191,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Train { algo, env, config, steps, seed, device, out, sets } => {
             train(algo, env, config, steps, seed, device, out, sets)?
+        }
+        Command::Export { what: ExportWhat::Csv { run_dir } } => {
+            for p in rocp_gpu::metrics::export_csv(&run_dir)? {
+                println!("{}", p.display());
+            }
         }
         Command::Info => print!("{}", rocp_gpu::info::report()),
         Command::Envs { what: None } => print!("{}", rocp_envs::envs_table()),

@@ -115,8 +115,9 @@ fn every_agent_and_cell_runs_end_to_end() {
         // updates start after the warm-up once an episode is stored (200-step episodes: at step 200)
         assert!((100..=151).contains(&last.updates), "{algo} on {env}: {} updates", last.updates);
         assert!(last.qf1_loss.unwrap().is_finite() && last.eval_return_mean.is_finite());
-        let csv = std::fs::read_to_string(out_dir.join("progress.csv")).unwrap();
-        assert_eq!(csv.lines().count(), 3, "{algo} on {env}: header + 2 rows");
+        let (msgs, complete) = rocp_gpu::metrics::read(&out_dir.join("metrics.mcap")).unwrap();
+        assert!(complete, "{algo} on {env}: metrics.mcap finished cleanly");
+        assert_eq!(msgs.iter().filter(|m| m.topic == "/eval").count(), 2, "{algo} on {env}: two evaluations");
         let saved = Config::resolve(None, None, Some(&out_dir.join("config.toml")), &[]).unwrap();
         assert_eq!(saved, c, "config.toml reproduces the run's config");
     }

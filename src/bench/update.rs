@@ -36,7 +36,15 @@ pub struct Row {
 fn batch(t: usize, b: usize, od: usize, ad: usize, seed: u64) -> Batch {
     let mut r = HostRng::new(seed);
     let mut v = |n: usize| (0..n).map(|_| r.symmetric(1.0) as f32).collect::<Vec<f32>>();
-    Batch { t, b, obs: v((t + 1) * b * od), act: v(t * b * ad), rew: v(t * b), done: vec![0.0; t * b], mask: vec![1.0; t * b] }
+    Batch {
+        t,
+        b,
+        obs: v((t + 1) * b * od),
+        act: v(t * b * ad),
+        rew: v(t * b),
+        done: vec![0.0; t * b],
+        mask: vec![1.0; t * b],
+    }
 }
 
 fn time_update<B: Backend>(be: &B, sync: &dyn Fn(), algo: &str, t: usize, samples: usize) -> Result<f64> {
@@ -66,7 +74,8 @@ fn time_update<B: Backend>(be: &B, sync: &dyn Fn(), algo: &str, t: usize, sample
 /// `wgpu_kinds` allows, on wgpu adapters (`software` includes lavapipe, which is very slow at
 /// this size).
 pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool) -> Result<Vec<Row>> {
-    let list: Vec<String> = if algos.is_empty() { ALGOS.iter().map(|s| s.to_string()).collect() } else { algos.to_vec() };
+    let list: Vec<String> =
+        if algos.is_empty() { ALGOS.iter().map(|s| s.to_string()).collect() } else { algos.to_vec() };
     let mut cases: Vec<(String, usize)> = list.iter().map(|a| (a.clone(), 200)).collect();
     if list.iter().any(|a| a == "rsac") {
         cases.push(("rsac".into(), 50));
@@ -80,20 +89,42 @@ pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool) -> Resul
     let cpu_be = CpuBackend::<f32>::new();
     for (algo, t) in cases {
         if cpu {
-            rows.push(Row { algo: algo.clone(), t, backend: cpu_be.describe(), ms: time_update(&cpu_be, &|| {}, &algo, t, samples)? });
+            rows.push(Row {
+                algo: algo.clone(),
+                t,
+                backend: cpu_be.describe(),
+                ms: time_update(&cpu_be, &|| {}, &algo, t, samples)?,
+            });
         }
         for g in &gpus {
             let ms = time_update(g, &|| g.sync(), &algo, t, samples)?;
-            rows.push(Row { algo: algo.clone(), t, backend: format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend), ms });
+            rows.push(Row {
+                algo: algo.clone(),
+                t,
+                backend: format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend),
+                ms,
+            });
         }
     }
     Ok(rows)
 }
 
 pub fn table(rows: &[Row]) -> String {
-    let mut s = String::from("B=10 episodes x T steps (MLP agents: 100 transitions), LSTM 2x256, MLP 256x256; medians\n");
-    s += &format!("| {:<10} | {:>4} | {:<50} | {:>10} | {:>12} | {:>9} |\n", "algo", "T", "backend", "ms/update", "PyTorch ms", "vs PyTorch");
-    s += &format!("|{}|{}|{}|{}|{}|{}|\n", "-".repeat(12), "-".repeat(6), "-".repeat(52), "-".repeat(12), "-".repeat(14), "-".repeat(11));
+    let mut s =
+        String::from("B=10 episodes x T steps (MLP agents: 100 transitions), LSTM 2x256, MLP 256x256; medians\n");
+    s += &format!(
+        "| {:<10} | {:>4} | {:<50} | {:>10} | {:>12} | {:>9} |\n",
+        "algo", "T", "backend", "ms/update", "PyTorch ms", "vs PyTorch"
+    );
+    s += &format!(
+        "|{}|{}|{}|{}|{}|{}|\n",
+        "-".repeat(12),
+        "-".repeat(6),
+        "-".repeat(52),
+        "-".repeat(12),
+        "-".repeat(14),
+        "-".repeat(11)
+    );
     for r in rows {
         let t = if r.algo.starts_with('r') { r.t.to_string() } else { "1".into() };
         let pt = pytorch_ms(&r.algo, r.t);

@@ -4,7 +4,6 @@
 
 pub mod config;
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -15,10 +14,11 @@ pub use config::Config;
 use crate::algo::agent::{Policy, UpdateStats};
 use crate::algo::Agent;
 use crate::backend::Backend;
+use crate::metrics::MetricsWriter;
 use crate::nn::HostRng;
 use crate::replay::{EpisodeBuffer, TransitionBuffer};
 
-/// One evaluation window's statistics (one CSV row).
+/// One evaluation window's statistics (the /eval, /update and /perf messages).
 #[derive(Clone, Debug, Default)]
 pub struct Record {
     pub step: u64,
@@ -45,40 +45,43 @@ pub struct Record {
     pub ms_per_update: Option<f64>,
 }
 
-const CSV_HEADER: &str = "step,wall_s,train_return,train_length,eval_return_mean,eval_return_min,eval_return_max,eval_length,success_rate,updates,qf1_values,qf2_values,qf_corr,qf1_loss,qf2_loss,actor_loss,alpha,alpha_loss,entropy,env_steps_per_s,updates_per_s,ms_per_update";
-
-fn opt(v: Option<f64>) -> String {
-    v.map(|x| format!("{x}")).unwrap_or_default()
-}
-
-impl Record {
-    fn csv(&self) -> String {
-        format!(
-            "{},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{:.1},{}",
-            self.step,
-            self.wall_s,
-            opt(self.train_return),
-            opt(self.train_length),
-            self.eval_return_mean,
-            self.eval_return_min,
-            self.eval_return_max,
-            self.eval_length,
-            opt(self.success_rate),
-            self.updates,
-            opt(self.qf1_values),
-            opt(self.qf2_values),
-            opt(self.qf_corr),
-            opt(self.qf1_loss),
-            opt(self.qf2_loss),
-            opt(self.actor_loss),
-            opt(self.alpha),
-            opt(self.alpha_loss),
-            opt(self.entropy),
-            self.env_steps_per_s,
-            self.updates_per_s,
-            opt(self.ms_per_update)
-        )
-    }
+fn log_record(m: &mut MetricsWriter, r: &Record) -> Result<()> {
+    let (s, w) = (r.step, r.wall_s);
+    m.log(
+        "/eval",
+        s,
+        w,
+        &[
+            ("eval_return_mean", Some(r.eval_return_mean)),
+            ("eval_return_min", Some(r.eval_return_min)),
+            ("eval_return_max", Some(r.eval_return_max)),
+            ("eval_length", Some(r.eval_length)),
+            ("success_rate", r.success_rate),
+        ],
+    )?;
+    m.log(
+        "/update",
+        s,
+        w,
+        &[
+            ("updates", Some(r.updates as f64)),
+            ("qf1_values", r.qf1_values),
+            ("qf2_values", r.qf2_values),
+            ("qf_corr", r.qf_corr),
+            ("qf1_loss", r.qf1_loss),
+            ("qf2_loss", r.qf2_loss),
+            ("actor_loss", r.actor_loss),
+            ("alpha", r.alpha),
+            ("alpha_loss", r.alpha_loss),
+            ("entropy", r.entropy),
+        ],
+    )?;
+    m.log(
+        "/perf",
+        s,
+        w,
+        &[("env_steps_per_s", Some(r.env_steps_per_s)), ("updates_per_s", Some(r.updates_per_s)), ("ms_per_update", r.ms_per_update)],
+    )
 }
 
 /// Mean of the `Some` values of a field over a window's updates.
@@ -140,8 +143,8 @@ fn evaluate<B: Backend>(
     ))
 }
 
-/// Train with `cfg` on backend `be`. With `out`, the resolved config and `progress.csv` are
-/// written there. `progress` shows a live bar on a terminal.
+/// Train with `cfg` on backend `be`. With `out`, the resolved config (`config.toml`) and the
+/// metrics (`metrics.mcap`) are written there. `progress` shows a live bar on a terminal.
 pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool) -> Result<Outcome> {
     let acfg = cfg.agent()?;
     let mut env = rocp_envs::make(&cfg.env, cfg.seed).map_err(|e| anyhow!("{e}"))?;
@@ -160,13 +163,23 @@ pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: boo
     };
     let mut rng = HostRng::new(cfg.seed ^ 0xB0FF_E125);
     let mut warm_rng = HostRng::new(cfg.seed ^ 0x0A11_D0FF);
-    let mut csv = match out {
+    let mut metrics = match out {
         Some(dir) => {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
             std::fs::write(dir.join("config.toml"), cfg.to_toml())?;
-            let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("progress.csv"))?);
-            writeln!(f, "{CSV_HEADER}")?;
-            Some(f)
+            let meta: std::collections::BTreeMap<String, String> = [
+                ("config", cfg.to_toml()),
+                ("algo", cfg.algo.clone()),
+                ("env", cfg.env.clone()),
+                ("seed", cfg.seed.to_string()),
+                ("device", be.describe()),
+                ("version", env!("CARGO_PKG_VERSION").to_string()),
+                ("git_revision", env!("ROCP_GIT_REV").to_string()),
+            ]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+            Some(MetricsWriter::create(&dir.join("metrics.mcap"), meta)?)
         }
         None => None,
     };
@@ -209,6 +222,10 @@ pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: boo
         }
         obs = st.obs;
         if end {
+            if let Some(m) = metrics.as_mut() {
+                let fields = [("episodic_return", Some(ep_ret)), ("episodic_length", Some(ep_len as f64))];
+                m.log("/train/episode", step + 1, start.elapsed().as_secs_f64(), &fields)?;
+            }
             win_rets.push(ep_ret);
             win_lens.push(ep_len as f64);
             ep_ret = 0.0;
@@ -281,9 +298,9 @@ pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: boo
             if progress {
                 bar.println(line);
             }
-            if let Some(f) = csv.as_mut() {
-                writeln!(f, "{}", rec.csv())?;
-                f.flush()?;
+            if let Some(m) = metrics.as_mut() {
+                log_record(m, &rec)?;
+                m.flush()?;
             }
             records.push(rec);
             win_rets.clear();
@@ -295,5 +312,8 @@ pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: boo
         }
     }
     bar.finish_and_clear();
+    if let Some(m) = metrics {
+        m.finish()?;
+    }
     Ok(Outcome { records, out_dir: out.map(Path::to_path_buf) })
 }
