@@ -7,4 +7,5 @@ pub mod info;
 pub mod metrics;
 pub mod nn;
 pub mod replay;
+pub mod store;
 pub mod train;

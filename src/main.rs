@@ -41,6 +41,10 @@ enum Command {
         /// override a config key: --set key=value (repeatable)
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
+        /// continue the run in this directory from its newest valid checkpoint (its
+        /// config.toml decides everything; other options are not allowed)
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["algo", "env", "config", "steps", "seed", "out", "sets"])]
+        resume: Option<std::path::PathBuf>,
     },
     /// Export a run's metrics (metrics.mcap) as one CSV per channel, for pandas users.
     Export {
@@ -144,7 +148,6 @@ fn train(
     out: Option<std::path::PathBuf>,
     mut sets: Vec<String>,
 ) -> anyhow::Result<()> {
-    use rocp_gpu::backend::{device as dev, Backend, DeviceChoice, DeviceKind};
     for (k, v) in [
         ("steps", steps.map(|v| v.to_string())),
         ("seed", seed.map(|v| v.to_string())),
@@ -157,20 +160,49 @@ fn train(
     let cfg = rocp_gpu::train::Config::resolve(algo.as_deref(), env.as_deref(), config.as_deref(), &sets)?;
     let out =
         out.unwrap_or_else(|| std::path::PathBuf::from(format!("runs/{}/{}/seed-{}", cfg.env, cfg.algo, cfg.seed)));
-    let choice: DeviceChoice = cfg.device.parse()?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let outcome = match dev::resolve(choice)? {
+    let outcome = on_device(
+        &cfg.device,
+        |be| rocp_gpu::train::train(be, &cfg, Some(&out), tty),
+        |be| rocp_gpu::train::train(be, &cfg, Some(&out), tty),
+    )?;
+    report(&cfg, &outcome, &out);
+    Ok(())
+}
+
+/// Run `f` on the backend the device choice resolves to, printing it first.
+fn on_device<T>(
+    choice: &str,
+    f_cpu: impl FnOnce(&rocp_gpu::backend::cpu::CpuBackend<f32>) -> anyhow::Result<T>,
+    f_gpu: impl FnOnce(&rocp_gpu::backend::gpu::GpuBackend) -> anyhow::Result<T>,
+) -> anyhow::Result<T> {
+    use rocp_gpu::backend::{device as dev, Backend, DeviceChoice, DeviceKind};
+    let choice: DeviceChoice = choice.parse()?;
+    match dev::resolve(choice)? {
         DeviceKind::Cpu => {
             let be = rocp_gpu::backend::cpu::CpuBackend::<f32>::new();
             eprintln!("device: {}", be.describe());
-            rocp_gpu::train::train(&be, &cfg, Some(&out), tty)?
+            f_cpu(&be)
         }
         DeviceKind::Wgpu(adapter) => {
             let be = rocp_gpu::backend::gpu::GpuBackend::new(&adapter)?;
             eprintln!("device: {}", be.describe());
-            rocp_gpu::train::train(&be, &cfg, Some(&out), tty)?
+            f_gpu(&be)
         }
-    };
+    }
+}
+
+fn resume(dir: &std::path::Path, device: Option<String>) -> anyhow::Result<()> {
+    let cfg = rocp_gpu::train::Config::resolve(None, None, Some(&dir.join("config.toml")), &[])?;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let dev = device.unwrap_or(cfg.device.clone());
+    let outcome =
+        on_device(&dev, |be| rocp_gpu::train::resume(be, dir, tty), |be| rocp_gpu::train::resume(be, dir, tty))?;
+    report(&cfg, &outcome, dir);
+    Ok(())
+}
+
+fn report(cfg: &rocp_gpu::train::Config, outcome: &rocp_gpu::train::Outcome, out: &std::path::Path) {
     if let Some(r) = outcome.records.last() {
         println!(
             "{} on {}: {} steps, final eval return {:.2} (min {:.2}, max {:.2}), {:.1} s; records in {}",
@@ -184,12 +216,12 @@ fn train(
             out.display()
         );
     }
-    Ok(())
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Train { algo, env, config, steps, seed, device, out, sets } => {
+        Command::Train { resume: Some(dir), device, .. } => resume(&dir, device)?,
+        Command::Train { algo, env, config, steps, seed, device, out, sets, resume: None } => {
             train(algo, env, config, steps, seed, device, out, sets)?
         }
         Command::Export { what: ExportWhat::Csv { run_dir } } => {

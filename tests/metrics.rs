@@ -70,7 +70,16 @@ fn a_killed_run_keeps_its_metrics_up_to_the_last_flush() {
     let dir = tmp("killed");
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_rocp-gpu"))
         .args(["train", "--algo", "td3", "--env", "pendulum", "--device", "cpu", "--steps", "1000000"])
-        .args(["--set", "eval_every=200", "--set", "eval_episodes=1", "--set", "warmup_steps=100", "--set", "mlp_hidden=[16,16]"])
+        .args([
+            "--set",
+            "eval_every=200",
+            "--set",
+            "eval_episodes=1",
+            "--set",
+            "warmup_steps=100",
+            "--set",
+            "mlp_hidden=[16,16]",
+        ])
         .arg("--out")
         .arg(&dir)
         .stdout(std::process::Stdio::null())
@@ -81,7 +90,8 @@ fn a_killed_run_keeps_its_metrics_up_to_the_last_flush() {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
     let evals = loop {
         std::thread::sleep(std::time::Duration::from_millis(200));
-        let n = rocp_gpu::metrics::read(&path).map(|(m, _)| m.iter().filter(|m| m.topic == "/eval").count()).unwrap_or(0);
+        let n =
+            rocp_gpu::metrics::read(&path).map(|(m, _)| m.iter().filter(|m| m.topic == "/eval").count()).unwrap_or(0);
         if n >= 3 {
             break n;
         }

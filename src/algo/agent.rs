@@ -13,6 +13,8 @@
 //! Networks, their backward passes and Adam run on the backend; the loss algebra (a few
 //! thousand numbers) runs on the host in f64.
 
+use std::path::Path;
+
 use anyhow::{bail, Result};
 
 use super::{AgentConfig, Encoder, Rule};
@@ -46,7 +48,7 @@ struct Head<B: Backend> {
 }
 
 /// Statistics of one update (CleanRL/SB3-style names).
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct UpdateStats {
     pub qf1_values: f64,
     pub qf2_values: Option<f64>,
@@ -662,6 +664,73 @@ impl<B: Backend> Agent<B> {
             bail!("log alpha is {} after update {}: training diverged", self.log_alpha, self.updates);
         }
         Ok(())
+    }
+
+    /// Everything but the networks' tensors, for checkpoints.
+    fn scalars(&self) -> serde_json::Value {
+        serde_json::json!({
+            "log_alpha": self.log_alpha,
+            "alpha_adam": [self.alpha_adam.0, self.alpha_adam.1, self.alpha_adam.2],
+            "updates": self.updates,
+            "rng": self.rng.position(),
+        })
+    }
+
+    /// Write every parameter set with its optimizer state, the actor in `torch.nn` layout, and
+    /// the agent's scalars and RNG position into `dir`.
+    pub fn save(&self, be: &B, dir: &Path) -> Result<()> {
+        for (role, ps) in self.params() {
+            crate::store::save_params(be, ps, &dir.join(format!("state_{role}.safetensors")))?;
+        }
+        self.actor.ps.save_module(be, 0, "", &dir.join("actor.safetensors"))?;
+        if let Some(e) = &self.actor_enc {
+            e.ps.save_module(be, 0, "", &dir.join("actor_summarizer.safetensors"))?;
+        }
+        if let Some(e) = &self.shared {
+            e.ps.save_module(be, 0, "", &dir.join("summarizer.safetensors"))?;
+        }
+        std::fs::write(dir.join("agent.json"), self.scalars().to_string())?;
+        Ok(())
+    }
+
+    /// Restore what [`Agent::save`] wrote (same architecture required).
+    pub fn load(&mut self, be: &B, dir: &Path) -> Result<()> {
+        let roles: Vec<&'static str> = self.params().into_iter().map(|(r, _)| r).collect();
+        for role in roles {
+            let ps = self.params_mut(role);
+            crate::store::load_params(be, ps, &dir.join(format!("state_{role}.safetensors")))?;
+        }
+        let text = std::fs::read_to_string(dir.join("agent.json"))?;
+        let v: serde_json::Value = serde_json::from_str(&text)?;
+        let bad = || anyhow::anyhow!("{}: malformed agent.json", dir.display());
+        self.log_alpha = v["log_alpha"].as_f64().ok_or_else(bad)?;
+        let a = &v["alpha_adam"];
+        self.alpha_adam =
+            (a[0].as_f64().ok_or_else(bad)?, a[1].as_f64().ok_or_else(bad)?, a[2].as_u64().ok_or_else(bad)? as u32);
+        self.updates = v["updates"].as_u64().ok_or_else(bad)?;
+        let r = &v["rng"];
+        self.rng = HostRng::restore(
+            r[0].as_u64().ok_or_else(bad)?,
+            r[1].as_u64().ok_or_else(bad)?,
+            r[2].as_u64().ok_or_else(bad)? as usize,
+        );
+        Ok(())
+    }
+
+    fn params_mut(&mut self, role: &str) -> &mut Params<B> {
+        match role {
+            "actor" => &mut self.actor.ps,
+            "critic" => &mut self.critic.ps,
+            "actor_target" => self.actor.targ.as_mut().unwrap(),
+            "critic_target" => self.critic.targ.as_mut().unwrap(),
+            "actor_summarizer" => &mut self.actor_enc.as_mut().unwrap().ps,
+            "actor_summarizer_target" => self.actor_enc.as_mut().unwrap().targ.as_mut().unwrap(),
+            "critic_summarizer" => &mut self.critic_enc.as_mut().unwrap().ps,
+            "critic_summarizer_target" => self.critic_enc.as_mut().unwrap().targ.as_mut().unwrap(),
+            "summarizer" => &mut self.shared.as_mut().unwrap().ps,
+            "summarizer_target" => self.shared.as_mut().unwrap().targ.as_mut().unwrap(),
+            o => panic!("unknown parameter role {o}"),
+        }
     }
 
     /// The parameter sets, by role (for checkpoints and tests).

@@ -16,7 +16,18 @@ pub const CHANNELS: &[(&str, &[&str])] = &[
     ("/eval", &["eval_return_mean", "eval_return_min", "eval_return_max", "eval_length", "success_rate"]),
     (
         "/update",
-        &["updates", "qf1_values", "qf2_values", "qf_corr", "qf1_loss", "qf2_loss", "actor_loss", "alpha", "alpha_loss", "entropy"],
+        &[
+            "updates",
+            "qf1_values",
+            "qf2_values",
+            "qf_corr",
+            "qf1_loss",
+            "qf2_loss",
+            "actor_loss",
+            "alpha",
+            "alpha_loss",
+            "entropy",
+        ],
     ),
     ("/perf", &["env_steps_per_s", "updates_per_s", "ms_per_update"]),
 ];
@@ -118,7 +129,8 @@ impl Message {
 /// by a killed run yields the messages of its complete chunks.
 pub fn read(path: &Path) -> Result<(Vec<Message>, bool)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let stream = mcap::MessageStream::new(&bytes).map_err(|e| anyhow!("{} is not an MCAP file: {e}", path.display()))?;
+    let stream =
+        mcap::MessageStream::new(&bytes).map_err(|e| anyhow!("{} is not an MCAP file: {e}", path.display()))?;
     let mut out = Vec::new();
     let mut complete = true;
     for m in stream {
@@ -158,7 +170,8 @@ pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>> {
         let cols: Vec<&str> = ["step", "wall_s"].iter().chain(fields.iter()).copied().collect();
         let mut text = cols.join(",") + "\n";
         for m in msgs.iter().filter(|m| m.topic == *topic) {
-            let row: Vec<String> = cols.iter().map(|c| m.fields.get(*c).map(|v| v.to_string()).unwrap_or_default()).collect();
+            let row: Vec<String> =
+                cols.iter().map(|c| m.fields.get(*c).map(|v| v.to_string()).unwrap_or_default()).collect();
             text += &(row.join(",") + "\n");
         }
         let path = run_dir.join(format!("{}.csv", topic.trim_start_matches('/').replace('/', "_")));

@@ -42,8 +42,38 @@ impl HostRng {
     pub fn position(&self) -> (u64, u64, usize) {
         (self.key, self.counter, self.used)
     }
+    /// A generator at a saved [`HostRng::position`].
+    pub fn restore(key: u64, counter: u64, used: usize) -> Self {
+        let mut r = HostRng::new(key);
+        if used < 4 && counter > 0 {
+            // refill the block the position points into, then skip what was used
+            r.counter = counter - 1;
+            r.used = 4;
+            r.next_u32();
+            r.used = used;
+        }
+        r.counter = counter;
+        r
+    }
     /// A generator for a named sub-stream (independent of draw order elsewhere).
     pub fn fork(&mut self, tag: u64) -> HostRng {
         HostRng::new(self.key.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ tag.wrapping_add(self.next_u32() as u64))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn restore_continues_the_stream() {
+        let mut a = HostRng::new(9);
+        for round in 0..9 {
+            let (k, c, u) = a.position();
+            let mut b = HostRng::restore(k, c, u);
+            for _ in 0..=round {
+                assert_eq!(a.next_u32(), b.next_u32(), "round {round} at position {c}/{u}");
+            }
+        }
     }
 }

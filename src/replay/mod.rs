@@ -213,6 +213,110 @@ impl TransitionBuffer {
     }
 }
 
+impl EpisodeBuffer {
+    /// Save the stored episodes (the running one must be closed: checkpoints are taken at
+    /// episode boundaries).
+    pub fn save(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        anyhow::ensure!(self.open.is_none(), "episode buffer saved in the middle of an episode");
+        let cat = |f: &dyn Fn(&Episode) -> &Vec<f32>| {
+            self.episodes.iter().flat_map(|e| f(e).iter().map(|&x| x as f64)).collect::<Vec<f64>>()
+        };
+        let lens: Vec<f64> = self.episodes.iter().map(|e| e.len() as f64).collect();
+        let meta = std::collections::BTreeMap::from([("next".to_string(), self.next.to_string())]);
+        crate::store::write_arrays(
+            path,
+            &[
+                ("lengths", lens),
+                ("obs", cat(&|e| &e.obs)),
+                ("act", cat(&|e| &e.act)),
+                ("rew", cat(&|e| &e.rew)),
+                ("done", cat(&|e| &e.done)),
+            ],
+            meta,
+        )
+    }
+
+    pub fn load(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        let (a, meta) = crate::store::read_arrays(path)?;
+        let get = |k: &str| a.get(k).ok_or_else(|| anyhow::anyhow!("{}: missing {k}", path.display()));
+        let (lens, obs, act, rew, done) = (get("lengths")?, get("obs")?, get("act")?, get("rew")?, get("done")?);
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let (mut po, mut pa, mut pr) = (0, 0, 0);
+        self.episodes.clear();
+        for &l in lens {
+            let l = l as usize;
+            let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            anyhow::ensure!(
+                po + (l + 1) * od <= obs.len() && pr + l <= rew.len(),
+                "{}: truncated replay data",
+                path.display()
+            );
+            self.episodes.push(Episode {
+                obs: f(&obs[po..po + (l + 1) * od]),
+                act: f(&act[pa..pa + l * ad]),
+                rew: f(&rew[pr..pr + l]),
+                done: f(&done[pr..pr + l]),
+            });
+            po += (l + 1) * od;
+            pa += l * ad;
+            pr += l;
+        }
+        self.next = meta.get("next").and_then(|s| s.parse().ok()).unwrap_or(0);
+        self.open = None;
+        Ok(())
+    }
+}
+
+impl TransitionBuffer {
+    pub fn save(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        let f = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+        let meta = std::collections::BTreeMap::from([
+            ("next".to_string(), self.next.to_string()),
+            ("len".to_string(), self.len.to_string()),
+        ]);
+        crate::store::write_arrays(
+            path,
+            &[
+                ("obs", f(&self.obs)),
+                ("next_obs", f(&self.next_obs)),
+                ("act", f(&self.act)),
+                ("rew", f(&self.rew)),
+                ("done", f(&self.done)),
+            ],
+            meta,
+        )
+    }
+
+    pub fn load(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        let (a, meta) = crate::store::read_arrays(path)?;
+        let get = |k: &str| -> anyhow::Result<Vec<f32>> {
+            Ok(a.get(k)
+                .ok_or_else(|| anyhow::anyhow!("{}: missing {k}", path.display()))?
+                .iter()
+                .map(|&x| x as f32)
+                .collect())
+        };
+        self.obs = get("obs")?;
+        self.next_obs = get("next_obs")?;
+        self.act = get("act")?;
+        self.rew = get("rew")?;
+        self.done = get("done")?;
+        let num = |k: &str| {
+            meta.get(k)
+                .and_then(|s| s.parse::<usize>().ok())
+                .ok_or_else(|| anyhow::anyhow!("{}: missing {k}", path.display()))
+        };
+        self.next = num("next")?;
+        self.len = num("len")?;
+        anyhow::ensure!(
+            self.rew.len() == self.len && self.obs.len() == self.len * self.obs_dim,
+            "{}: inconsistent replay data",
+            path.display()
+        );
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -29,6 +29,8 @@ pub struct Config {
     pub episode_sampling: EpisodeSampling,
     pub eval_every: u64,
     pub eval_episodes: usize,
+    /// steps between checkpoints (taken at the next episode end; always one at the end)
+    pub checkpoint_every: u64,
     // agent
     pub cell: CellName,
     pub rnn_layers: usize,
@@ -78,6 +80,7 @@ impl Config {
             episode_sampling: EpisodeSampling::Uniform,
             eval_every: 1_000,
             eval_episodes: 10,
+            checkpoint_every: 10_000,
             cell: a.cell,
             rnn_layers: a.rnn_layers,
             rnn_hidden: a.rnn_hidden,

@@ -1,0 +1,76 @@
+//! Flat named arrays in safetensors files (f64), for checkpoints: parameter sets with their
+//! optimizer state, replay buffers.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{anyhow, bail, Context, Result};
+
+use crate::backend::{Backend, Scalar, TensorView};
+use crate::nn::Params;
+
+/// FNV-1a, 64 bit: enough to catch truncated or corrupt files.
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// Write named f64 arrays as one safetensors file.
+pub fn write_arrays(path: &Path, arrays: &[(&str, Vec<f64>)], meta: BTreeMap<String, String>) -> Result<()> {
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = arrays
+        .iter()
+        .map(|(n, v)| (n.to_string(), vec![v.len()], v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(n, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), b)?)))
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    safetensors::serialize_to_file(views, Some(meta.into_iter().collect()), path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// Read a file written by [`write_arrays`]: arrays by name and the metadata.
+pub fn read_arrays(path: &Path) -> Result<(BTreeMap<String, Vec<f64>>, BTreeMap<String, String>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let mut out = BTreeMap::new();
+    for (n, t) in st.tensors() {
+        out.insert(n, crate::nn::params::tensor_f64(&t)?);
+    }
+    let meta = meta.metadata().clone().map(|m| m.into_iter().collect()).unwrap_or_default();
+    Ok((out, meta))
+}
+
+/// A parameter set with its optimizer state.
+pub fn save_params<B: Backend>(be: &B, ps: &Params<B>, path: &Path) -> Result<()> {
+    let f = |t: &B::Tensor| be.read(t).into_iter().map(|x| x.to_f64()).collect::<Vec<f64>>();
+    let meta = BTreeMap::from([("adam_step".to_string(), ps.step.to_string())]);
+    write_arrays(path, &[("values", f(&ps.values)), ("adam_m", f(&ps.m)), ("adam_v", f(&ps.v))], meta)
+}
+
+pub fn load_params<B: Backend>(be: &B, ps: &mut Params<B>, path: &Path) -> Result<()> {
+    let (arrays, meta) = read_arrays(path)?;
+    for (name, t) in [("values", &ps.values), ("adam_m", &ps.m), ("adam_v", &ps.v)] {
+        let v = arrays.get(name).ok_or_else(|| anyhow!("{}: missing {name}", path.display()))?;
+        if v.len() != t.len() {
+            bail!(
+                "{}: {name} has {} values, the network has {} (different architecture?)",
+                path.display(),
+                v.len(),
+                t.len()
+            );
+        }
+        be.write(t, &v.iter().map(|&x| B::Elem::from_f64(x)).collect::<Vec<_>>());
+    }
+    ps.step = meta
+        .get("adam_step")
+        .and_then(|s| s.parse().ok())
+        .ok_or_else(|| anyhow!("{}: missing adam_step", path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,104 @@
+//! Checkpoints: everything a run needs to continue exactly where it was.
+//!
+//! `RUN_DIR/checkpoints/step-NNNNNNNNNN/` holds
+//! - `{role}.safetensors` per parameter set (values, Adam moments, step count; f64),
+//! - `actor.safetensors` / `actor_summarizer.safetensors` in `torch.nn` layout (f32, PyTorch
+//!   names: load with `module.load_state_dict(safetensors.torch.load_file(...))`),
+//! - `replay.safetensors` (the replay buffer),
+//! - `state.json` (counters, log α and its optimizer, every RNG position, the open evaluation
+//!   window's statistics),
+//! - `manifest.json`, written last: the FNV-1a hash of every file. A checkpoint without a
+//!   manifest, or whose files do not match it, is reported and skipped.
+//!
+//! Checkpoints are taken at episode boundaries (the first episode end after every
+//! `checkpoint_every` steps, and at the end), written to a temporary folder and renamed.
+//! The two newest are kept.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::store::fnv1a;
+
+#[derive(Serialize, Deserialize)]
+struct Manifest {
+    step: u64,
+    files: BTreeMap<String, String>,
+}
+
+/// Finish a checkpoint written into `tmp`: hash its files, write the manifest, move it into
+/// place as `checkpoints/step-N`, and keep the two newest.
+pub fn commit(run_dir: &Path, tmp: &Path, step: u64) -> Result<PathBuf> {
+    let mut files = BTreeMap::new();
+    for e in std::fs::read_dir(tmp)? {
+        let p = e?.path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        files.insert(name, format!("{:016x}", fnv1a(&std::fs::read(&p)?)));
+    }
+    std::fs::write(tmp.join("manifest.json"), serde_json::to_string_pretty(&Manifest { step, files })?)?;
+    let dst = run_dir.join("checkpoints").join(format!("step-{step:010}"));
+    if dst.exists() {
+        std::fs::remove_dir_all(&dst)?;
+    }
+    std::fs::rename(tmp, &dst).with_context(|| format!("moving checkpoint to {}", dst.display()))?;
+    let mut all = list(run_dir)?;
+    while all.len() > 2 {
+        let old = all.remove(0);
+        let _ = std::fs::remove_dir_all(old);
+    }
+    Ok(dst)
+}
+
+/// A fresh temporary folder for the next checkpoint.
+pub fn begin(run_dir: &Path) -> Result<PathBuf> {
+    let tmp = run_dir.join("checkpoints").join("incomplete");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    Ok(tmp)
+}
+
+fn list(run_dir: &Path) -> Result<Vec<PathBuf>> {
+    let dir = run_dir.join("checkpoints");
+    if !dir.exists() {
+        return Ok(Vec::new());
+    }
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().map(|n| n.to_string_lossy().starts_with("step-")).unwrap_or(false))
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+/// Check a checkpoint against its manifest.
+pub fn verify(ckpt: &Path) -> Result<u64> {
+    let text = std::fs::read_to_string(ckpt.join("manifest.json"))
+        .map_err(|_| anyhow!("{}: no manifest (incomplete checkpoint)", ckpt.display()))?;
+    let m: Manifest = serde_json::from_str(&text).map_err(|e| anyhow!("{}: corrupt manifest: {e}", ckpt.display()))?;
+    for (name, hash) in &m.files {
+        let bytes = std::fs::read(ckpt.join(name)).map_err(|_| anyhow!("{}: missing {name}", ckpt.display()))?;
+        if format!("{:016x}", fnv1a(&bytes)) != *hash {
+            bail!("{}: {name} is corrupt or truncated (hash mismatch)", ckpt.display());
+        }
+    }
+    Ok(m.step)
+}
+
+/// The newest valid checkpoint of a run; invalid newer ones are reported on stderr and skipped.
+pub fn latest_valid(run_dir: &Path) -> Result<(PathBuf, u64)> {
+    let all = list(run_dir)?;
+    if all.is_empty() {
+        bail!("{}: no checkpoints to resume from", run_dir.display());
+    }
+    for c in all.iter().rev() {
+        match verify(c) {
+            Ok(step) => return Ok((c.clone(), step)),
+            Err(e) => eprintln!("warning: skipping checkpoint: {e}"),
+        }
+    }
+    bail!("{}: every checkpoint is corrupt", run_dir.display())
+}
