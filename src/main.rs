@@ -46,6 +46,22 @@ enum Command {
         #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["algo", "env", "config", "steps", "seed", "out", "sets"])]
         resume: Option<std::path::PathBuf>,
     },
+    /// Run the deterministic actor of a run's newest valid checkpoint; optionally record every
+    /// step (observation, action, reward, done flags, env state, summarizer h and c) as MCAP.
+    Eval {
+        /// the run directory (holds config.toml and checkpoints/)
+        #[arg(long, value_name = "RUN_DIR")]
+        checkpoint: std::path::PathBuf,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// write every step to this MCAP file (format: src/train/eval.rs)
+        #[arg(long)]
+        record: Option<std::path::PathBuf>,
+        #[arg(long, default_value = "auto")]
+        device: String,
+    },
     /// Export a run's metrics (metrics.mcap) as one CSV per channel, for pandas users.
     Export {
         #[command(subcommand)]
@@ -227,6 +243,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Export { what: ExportWhat::Csv { run_dir } } => {
             for p in rocp_gpu::metrics::export_csv(&run_dir)? {
                 println!("{}", p.display());
+            }
+        }
+        Command::Eval { checkpoint, episodes, seed, record, device } => {
+            let f = |r: rocp_gpu::train::eval::EvalSummary| {
+                let n = r.returns.len().max(1) as f64;
+                for (i, (ret, len)) in r.returns.iter().zip(&r.lengths).enumerate() {
+                    println!("episode {i}: return {ret:.3}, {len} steps");
+                }
+                println!("mean return {:.3} over {} episodes", r.returns.iter().sum::<f64>() / n, r.returns.len());
+                if let Some(s) = r.successes {
+                    println!("success rate {:.2}", s as f64 / n);
+                }
+            };
+            let rec = record.as_deref();
+            on_device(
+                &device,
+                |be| rocp_gpu::train::eval::eval_checkpoint(be, &checkpoint, episodes, seed, rec).map(f),
+                |be| rocp_gpu::train::eval::eval_checkpoint(be, &checkpoint, episodes, seed, rec).map(f),
+            )?;
+            if let Some(r) = rec {
+                println!("recorded to {}", r.display());
             }
         }
         Command::Info => print!("{}", rocp_gpu::info::report()),

@@ -71,6 +71,17 @@ pub struct Policy<B: Backend> {
     prev_action: Vec<f32>,
 }
 
+impl<B: Backend> Policy<B> {
+    /// The summarizer's state per layer after the last action: (h, c), each `[H]` (c is empty
+    /// for GRU and VRNN); empty for MLP agents.
+    pub fn memory(&self, be: &B) -> Vec<(Vec<f64>, Vec<f64>)> {
+        match &self.enc {
+            None => Vec::new(),
+            Some((_, _, st)) => st.h.iter().zip(&st.c).map(|(h, c)| (host(be, h), host(be, c))).collect(),
+        }
+    }
+}
+
 pub struct Agent<B: Backend> {
     pub cfg: AgentConfig,
     pub obs_dim: usize,

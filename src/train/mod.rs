@@ -4,6 +4,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod eval;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -1,0 +1,115 @@
+//! `rocp-gpu eval --checkpoint RUN_DIR`: run the deterministic actor of a run's newest valid
+//! checkpoint, optionally recording every step.
+//!
+//! Recording format (`--record FILE`, MCAP, one message per step on channel `/eval/step`,
+//! JSON, schema `EvalStep`): `episode`, `t` (step in the episode), `obs` (the observation the
+//! action was chosen from), `action`, `reward`, `terminated`, `truncated`, `success` (push-r-bump)
+//! and, for recurrent agents, `h` and `c`: the summarizer's hidden and cell states after
+//! reading `obs`, one array per layer (`c` arrays are empty for GRU and VRNN). The env's full
+//! physical state is in `state` (names in the Metadata record `env`), so trajectories can be
+//! drawn without re-simulating.
+
+use std::collections::BTreeMap;
+use std::io::BufWriter;
+use std::path::Path;
+
+use anyhow::{anyhow, Result};
+
+use super::{checkpoint, eval_seed, Config};
+use crate::algo::Agent;
+use crate::backend::Backend;
+
+pub struct EvalSummary {
+    pub returns: Vec<f64>,
+    pub lengths: Vec<usize>,
+    pub successes: Option<usize>,
+}
+
+const SCHEMA: &str = r#"{"type":"object","properties":{"episode":{"type":"number"},"t":{"type":"number"},"obs":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"reward":{"type":"number"},"terminated":{"type":"boolean"},"truncated":{"type":"boolean"},"success":{"type":"boolean"},"state":{"type":"array","items":{"type":"number"}},"h":{"type":"array","items":{"type":"array","items":{"type":"number"}}},"c":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}"#;
+
+/// Evaluate `episodes` deterministic episodes of the run in `run_dir` (seed stream `seed`).
+pub fn eval_checkpoint<B: Backend>(
+    be: &B,
+    run_dir: &Path,
+    episodes: usize,
+    seed: u64,
+    record: Option<&Path>,
+) -> Result<EvalSummary> {
+    let cfg = Config::resolve(None, None, Some(&run_dir.join("config.toml")), &[])?;
+    let (ckpt, step) = checkpoint::latest_valid(run_dir)?;
+    let mut env = rocp_envs::make(&cfg.env, seed).map_err(|e| anyhow!("{e}"))?;
+    let spec = env.spec().clone();
+    let acfg = cfg.agent()?;
+    let t_max = if acfg.recurrent() { spec.max_steps } else { 1 };
+    let mut agent = Agent::new(be, acfg, spec.obs_dim, spec.act_dim, t_max, cfg.batch_size, 0);
+    agent.load(be, &ckpt)?;
+    let mut writer = match record {
+        Some(p) => {
+            let f = std::fs::File::create(p).map_err(|e| anyhow!("creating {}: {e}", p.display()))?;
+            let mut w = mcap::WriteOptions::new()
+                .compression(Some(mcap::Compression::Zstd))
+                .profile("")
+                .create(BufWriter::new(f))?;
+            let sid = w.add_schema("EvalStep", "jsonschema", SCHEMA.as_bytes())?;
+            let cid = w.add_channel(sid, "/eval/step", "json", &BTreeMap::new())?;
+            let meta = BTreeMap::from([
+                ("env".to_string(), cfg.env.clone()),
+                ("algo".to_string(), cfg.algo.clone()),
+                ("checkpoint_step".to_string(), step.to_string()),
+                ("state_names".to_string(), env.state_names().join(",")),
+                ("seed".to_string(), seed.to_string()),
+            ]);
+            w.write_metadata(&mcap::records::Metadata { name: "eval".into(), metadata: meta })?;
+            Some((w, cid))
+        }
+        None => None,
+    };
+    let mut policy = agent.policy(be);
+    let (mut returns, mut lengths, mut succ, mut has_succ) = (vec![], vec![], 0, false);
+    let mut seq = 0u32;
+    for ep in 0..episodes {
+        let mut obs = env.reset(Some(eval_seed(seed, u64::MAX, ep as u64)));
+        agent.reset(be, &mut policy);
+        let (mut ret, mut t, mut ok) = (0.0, 0usize, false);
+        loop {
+            let state = env.state();
+            let a = agent.act(be, &mut policy, &obs, true);
+            let st = env.step(&a).map_err(|e| anyhow!("{e}"))?;
+            if let Some((w, cid)) = writer.as_mut() {
+                let mem = policy.memory(be);
+                let msg = serde_json::json!({
+                    "episode": ep, "t": t, "obs": obs, "action": a, "reward": st.reward,
+                    "terminated": st.terminated, "truncated": st.truncated, "success": st.info.success.unwrap_or(false),
+                    "state": state,
+                    "h": mem.iter().map(|m| m.0.clone()).collect::<Vec<_>>(),
+                    "c": mem.iter().map(|m| m.1.clone()).collect::<Vec<_>>(),
+                });
+                seq += 1;
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_nanos() as u64)
+                    .unwrap_or(0);
+                let header =
+                    mcap::records::MessageHeader { channel_id: *cid, sequence: seq, log_time: now, publish_time: now };
+                w.write_to_known_channel(&header, msg.to_string().as_bytes())?;
+            }
+            ret += st.reward;
+            t += 1;
+            if let Some(s) = st.info.success {
+                has_succ = true;
+                ok |= s;
+            }
+            obs = st.obs;
+            if st.terminated || st.truncated {
+                break;
+            }
+        }
+        succ += ok as usize;
+        returns.push(ret);
+        lengths.push(t);
+    }
+    if let Some((mut w, _)) = writer {
+        w.finish()?;
+    }
+    Ok(EvalSummary { returns, lengths, successes: has_succ.then_some(succ) })
+}

@@ -1,0 +1,75 @@
+//! `rocp-gpu eval --record`: a run's checkpoint is evaluated and every step recorded; the
+//! recording reads back with the returns, the done flags and the summarizer states.
+
+use rocp_gpu::backend::cpu::CpuBackend;
+use rocp_gpu::train::{eval::eval_checkpoint, train, Config};
+
+#[test]
+fn eval_record_round_trip() {
+    let dir = std::env::temp_dir().join(format!("rocp-eval-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let sets: Vec<String> = [
+        "steps=400",
+        "warmup_steps=200",
+        "eval_every=200",
+        "eval_episodes=1",
+        "mlp_hidden=[16,16]",
+        "rnn_hidden=6",
+        "rnn_layers=2",
+        "batch_size=2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let cfg = Config::resolve(Some("rsac"), Some("watermaze"), None, &sets).unwrap();
+    let be = CpuBackend::<f32>::new();
+    train(&be, &cfg, Some(&dir), false).unwrap();
+    let rec = dir.join("eval.mcap");
+    let r = eval_checkpoint(&be, &dir, 3, 7, Some(&rec)).unwrap();
+    assert_eq!(r.returns.len(), 3);
+    // the same seed gives the same episodes
+    let again = eval_checkpoint(&be, &dir, 3, 7, None).unwrap();
+    assert_eq!(r.returns, again.returns);
+
+    let bytes = std::fs::read(&rec).unwrap();
+    let msgs: Vec<serde_json::Value> =
+        mcap::MessageStream::new(&bytes).unwrap().map(|m| serde_json::from_slice(&m.unwrap().data).unwrap()).collect();
+    assert_eq!(msgs.len(), r.lengths.iter().sum::<usize>());
+    for ep in 0..3 {
+        let steps: Vec<&serde_json::Value> = msgs.iter().filter(|m| m["episode"] == ep).collect();
+        assert_eq!(steps.len(), r.lengths[ep]);
+        let ret: f64 = steps.iter().map(|m| m["reward"].as_f64().unwrap()).sum();
+        assert!((ret - r.returns[ep]).abs() < 1e-9);
+        assert!(steps.last().unwrap()["truncated"].as_bool().unwrap(), "watermaze ends by the time limit");
+        for (t, m) in steps.iter().enumerate() {
+            assert_eq!(m["t"], t);
+            assert_eq!(m["obs"].as_array().unwrap().len(), 3);
+            assert_eq!(m["action"].as_array().unwrap().len(), 2);
+            let h = m["h"].as_array().unwrap();
+            assert_eq!(h.len(), 2, "one hidden state per layer");
+            assert!(h.iter().all(|l| l.as_array().unwrap().len() == 6));
+            assert_eq!(m["c"][0].as_array().unwrap().len(), 6, "LSTM cell state");
+        }
+        // states change along the episode (the memory is live)
+        assert_ne!(steps[0]["h"], steps[5]["h"]);
+    }
+    // the actor in torch.nn layout: nn.LSTM(3, 6, 2) state_dict names and shapes, and
+    // nn.Sequential(Linear(6,16), ReLU, Linear(16,16), ReLU, Linear(16, 2·|A|))
+    let (ckpt, _) = rocp_gpu::train::checkpoint::latest_valid(&dir).unwrap();
+    let shapes = |f: &str| -> std::collections::BTreeMap<String, Vec<usize>> {
+        let b = std::fs::read(ckpt.join(f)).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&b).unwrap();
+        st.tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec())).collect()
+    };
+    let s = shapes("actor_summarizer.safetensors");
+    assert_eq!(s["weight_ih_l0"], [24, 3]);
+    assert_eq!(s["weight_hh_l0"], [24, 6]);
+    assert_eq!(s["bias_ih_l1"], [24]);
+    assert_eq!(s.len(), 8);
+    let h = shapes("actor.safetensors");
+    assert_eq!(h["0.weight"], [16, 6]);
+    assert_eq!(h["2.weight"], [16, 16]);
+    assert_eq!(h["4.weight"], [4, 16]);
+    assert_eq!(h["4.bias"], [4]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
