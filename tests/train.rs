@@ -81,6 +81,20 @@ fn td3_learns_pendulum() {
 }
 
 #[test]
+fn rsac_with_a_small_lstm_beats_random_on_pendulum_p() {
+    // Positions only: the summarizer must infer the velocity. Measured (seed 0, LSTM 1x32, MLPs
+    // 64x64, CPU backend): best evaluation -548 by 11k steps, -356 by 13k; a random policy
+    // scores about -1250 (envs/tests/controllers.rs) and this run's untrained actor -1330.
+    let c = cfg(
+        "rsac",
+        "pendulum-p",
+        &["steps=12000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
+    );
+    let b = best(&c);
+    assert!(b >= -800.0, "RSAC on pendulum-p reached only {b} (random: about -1250)");
+}
+
+#[test]
 fn every_agent_and_cell_runs_end_to_end() {
     let dir = std::env::temp_dir().join(format!("rocp-train-{}", std::process::id()));
     for (algo, env, extra) in [
