@@ -50,6 +50,11 @@ fn eval_record_round_trip() {
             assert!(h.iter().all(|l| l.as_array().unwrap().len() == 6));
             assert_eq!(m["c"][0].as_array().unwrap().len(), 6, "LSTM cell state");
         }
+        // the last step also holds the state after it, so pictures can be drawn whole
+        let last = steps.last().unwrap();
+        assert_eq!(last["next_state"].as_array().unwrap().len(), 8, "watermaze's full state");
+        assert_eq!(last["next_obs"].as_array().unwrap().len(), 3);
+        assert!(steps[..steps.len() - 1].iter().all(|m| m.get("next_state").is_none()));
         // states change along the episode (the memory is live)
         assert_ne!(steps[0]["h"], steps[5]["h"]);
     }

@@ -35,12 +35,12 @@ pub mod soft_limit;
 pub mod watermaze;
 
 mod bench;
-mod render;
+pub mod render;
 mod rng;
 
 pub use bench::{bench_envs, bench_table, BenchRow};
 pub use policy::{random_policy, run_episode, scripted_policy, EpisodeRecord, Policy};
-pub use render::{render_episode, RenderSummary};
+pub use render::{render_episode, render_record, RenderSummary};
 pub use rng::Rng;
 
 /// Static description of an environment.

@@ -28,11 +28,14 @@ pub struct RenderSummary {
 }
 
 const SIZE: (u32, u32) = (1200, 800);
-const FONT: &str = "sans-serif";
+/// The font family every picture uses (registered by [`register_fonts`]).
+pub const FONT: &str = "sans-serif";
 
 type DrawResult = Result<(), Box<dyn Error>>;
 
-fn register_fonts() {
+/// Register the embedded DejaVu Sans under [`FONT`] (once per process). Call before drawing text
+/// with plotters: PNG text and the label layout of both backends go through it.
+pub fn register_fonts() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // The embedded font is known-good: a failure here is a build problem, reported at draw.
@@ -71,18 +74,7 @@ pub fn render_episode(id: &str, policy: &str, seed: u64, out: &Path) -> Result<R
     if rec.terminated {
         title.push_str(" (terminated)");
     }
-    let res = match ext.as_deref() {
-        Some("svg") => {
-            let root = SVGBackend::new(out, SIZE).into_drawing_area();
-            draw(&root, id, &rec, &title).and_then(|_| root.present().map_err(|e| e.into()))
-        }
-        _ => {
-            register_fonts();
-            let root = BitMapBackend::new(out, SIZE).into_drawing_area();
-            draw(&root, id, &rec, &title).and_then(|_| root.present().map_err(|e| e.into()))
-        }
-    };
-    res.map_err(|e| EnvError::Render(format!("{}: {e}", out.display())))?;
+    render_record(id, &rec, &title, out)?;
     Ok(RenderSummary {
         id: id.to_string(),
         policy: policy.to_string(),
@@ -92,6 +84,38 @@ pub fn render_episode(id: &str, policy: &str, seed: u64, out: &Path) -> Result<R
         success: rec.success,
         out: out.to_path_buf(),
     })
+}
+
+/// Draw an already recorded episode of env `id` to `out` (`.svg` or `.png`) under `title`: the
+/// pictures of [`render_episode`], for episodes that come from elsewhere (the trainer's evaluation
+/// recordings). `rec` needs `states` and `obs` with one entry more than `actions`; watermaze
+/// teleports are drawn where `infos[t].final_pos` is set.
+pub fn render_record(id: &str, rec: &EpisodeRecord, title: &str, out: &Path) -> Result<(), EnvError> {
+    spec_of(id)?;
+    let ext = out.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
+    if rec.states.len() != rec.len() + 1 || rec.obs.len() != rec.len() + 1 || rec.infos.len() != rec.len() {
+        return Err(EnvError::Render(format!(
+            "{}: an episode record needs T+1 states and observations and T infos ({} actions, {} states, {} obs, {} infos)",
+            out.display(),
+            rec.len(),
+            rec.states.len(),
+            rec.obs.len(),
+            rec.infos.len()
+        )));
+    }
+    register_fonts();
+    let res = match ext.as_deref() {
+        Some("svg") => {
+            let root = SVGBackend::new(out, SIZE).into_drawing_area();
+            draw(&root, id, rec, title).and_then(|_| root.present().map_err(|e| e.into()))
+        }
+        Some("png") => {
+            let root = BitMapBackend::new(out, SIZE).into_drawing_area();
+            draw(&root, id, rec, title).and_then(|_| root.present().map_err(|e| e.into()))
+        }
+        _ => return Err(EnvError::Render(format!("{}: the output file must end in .svg or .png", out.display()))),
+    };
+    res.map_err(|e| EnvError::Render(format!("{}: {e}", out.display())))
 }
 
 fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, id: &str, rec: &EpisodeRecord, title: &str) -> DrawResult
@@ -117,13 +141,15 @@ where
 // Helpers.
 
 /// Light-to-dark colour along an episode (t in [0, 1]).
-fn time_color(t: f64) -> RGBColor {
+pub fn time_color(t: f64) -> RGBColor {
     let t = t.clamp(0.0, 1.0);
     let lerp = |a: f64, b: f64| (a + (b - a) * t).round() as u8;
     RGBColor(lerp(150.0, 10.0), lerp(200.0, 40.0), lerp(255.0, 120.0))
 }
 
-fn range_of(vals: impl Iterator<Item = f64>, pad: f64, min_span: f64) -> (f64, f64) {
+/// The padded range of the finite values (`pad` of the span on each side), at least `min_span`
+/// wide; `(-1, 1)` when there are none.
+pub fn range_of(vals: impl Iterator<Item = f64>, pad: f64, min_span: f64) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in vals {
         if v.is_finite() {
@@ -144,7 +170,7 @@ fn range_of(vals: impl Iterator<Item = f64>, pad: f64, min_span: f64) -> (f64, f
 }
 
 /// Compact tick label: at most 3 decimals, trailing zeros dropped, no "-0".
-fn tick(v: &f64) -> String {
+pub fn tick(v: &f64) -> String {
     let mut t = format!("{:.3}", v);
     if t.contains('.') {
         while t.ends_with('0') {

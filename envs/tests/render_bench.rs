@@ -1,6 +1,8 @@
 //! Pictures and the throughput bench.
 
-use rocp_envs::{bench_envs, bench_table, registry, render_episode, EnvError};
+use rocp_envs::{
+    bench_envs, bench_table, make, registry, render_episode, render_record, run_episode, scripted_policy, EnvError,
+};
 use std::path::PathBuf;
 
 fn tmp_dir(name: &str) -> PathBuf {
@@ -74,4 +76,23 @@ fn bench_covers_every_env() {
     }
     let table = bench_table(&rows);
     assert!(table.lines().count() == rows.len() + 1);
+}
+
+#[test]
+fn render_record_draws_a_given_episode_and_checks_its_shape() {
+    let dir = tmp_dir("record");
+    let mut env = make("push-r-bump", 5).unwrap();
+    let mut pol = scripted_policy("push-r-bump").unwrap();
+    let mut rec = run_episode(env.as_mut(), pol.as_mut(), Some(5)).unwrap();
+    let png = dir.join("rec.png");
+    render_record("push-r-bump", &rec, "a recorded episode", &png).unwrap();
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert!(dark_pixels(&img, 34, 800) > 5000, "empty plot");
+    let svg = dir.join("rec.svg");
+    render_record("push-r-bump", &rec, "a recorded episode", &svg).unwrap();
+    assert!(std::fs::read_to_string(&svg).unwrap().contains("a recorded episode"));
+    // states and observations need one entry more than actions
+    rec.states.pop();
+    assert!(matches!(render_record("push-r-bump", &rec, "t", &png), Err(EnvError::Render(_))));
+    assert!(matches!(render_record("nope", &rec, "t", &png), Err(EnvError::UnknownEnv { .. })));
 }

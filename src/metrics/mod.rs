@@ -151,15 +151,22 @@ pub fn read(path: &Path) -> Result<(Vec<Message>, bool)> {
 
 /// The run's metadata record (config, seed, device, version, git revision).
 pub fn metadata(path: &Path) -> Result<BTreeMap<String, String>> {
+    metadata_named(path, "run")
+}
+
+/// The first Metadata record called `name` (`run` in metrics files, `eval` in evaluation
+/// recordings). Found in a file cut off by a killed process too: it is written before any data.
+pub fn metadata_named(path: &Path, name: &str) -> Result<BTreeMap<String, String>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     for rec in mcap::read::LinearReader::new(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))? {
-        if let Ok(mcap::records::Record::Metadata(m)) = rec {
-            if m.name == "run" {
-                return Ok(m.metadata);
-            }
+        match rec {
+            Ok(mcap::records::Record::Metadata(m)) if m.name == name => return Ok(m.metadata),
+            Ok(_) => {}
+            // the end of a cut-off file
+            Err(_) => break,
         }
     }
-    bail!("{}: no run metadata", path.display())
+    bail!("{}: no {name} metadata", path.display())
 }
 
 /// `rocp-gpu export csv RUN_DIR`: one CSV per channel (`train_episode.csv`, `eval.csv`, ...).

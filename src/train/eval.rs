@@ -6,8 +6,10 @@
 //! action was chosen from), `action`, `reward`, `terminated`, `truncated`, `success` (push-r-bump)
 //! and, for recurrent agents, `h` and `c`: the summarizer's hidden and cell states after
 //! reading `obs`, one array per layer (`c` arrays are empty for GRU and VRNN). The env's full
-//! physical state is in `state` (names in the Metadata record `env`), so trajectories can be
-//! drawn without re-simulating.
+//! physical state before the step is in `state` (names in the Metadata record `eval`); the last
+//! step of each episode also holds `next_obs` and `next_state` (after it), and a watermaze
+//! teleport step holds `final_pos` (the position before the teleport), so trajectories can be
+//! drawn whole without re-simulating.
 
 use std::collections::BTreeMap;
 use std::io::BufWriter;
@@ -25,7 +27,7 @@ pub struct EvalSummary {
     pub successes: Option<usize>,
 }
 
-const SCHEMA: &str = r#"{"type":"object","properties":{"episode":{"type":"number"},"t":{"type":"number"},"obs":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"reward":{"type":"number"},"terminated":{"type":"boolean"},"truncated":{"type":"boolean"},"success":{"type":"boolean"},"state":{"type":"array","items":{"type":"number"}},"h":{"type":"array","items":{"type":"array","items":{"type":"number"}}},"c":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}"#;
+const SCHEMA: &str = r#"{"type":"object","properties":{"episode":{"type":"number"},"t":{"type":"number"},"obs":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"reward":{"type":"number"},"terminated":{"type":"boolean"},"truncated":{"type":"boolean"},"success":{"type":"boolean"},"state":{"type":"array","items":{"type":"number"}},"next_obs":{"type":"array","items":{"type":"number"}},"next_state":{"type":"array","items":{"type":"number"}},"final_pos":{"type":"array","items":{"type":"number"}},"h":{"type":"array","items":{"type":"array","items":{"type":"number"}}},"c":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}"#;
 
 /// Evaluate `episodes` deterministic episodes of the run in `run_dir` (seed stream `seed`).
 pub fn eval_checkpoint<B: Backend>(
@@ -77,13 +79,20 @@ pub fn eval_checkpoint<B: Backend>(
             let st = env.step(&a).map_err(|e| anyhow!("{e}"))?;
             if let Some((w, cid)) = writer.as_mut() {
                 let mem = policy.memory(be);
-                let msg = serde_json::json!({
+                let mut msg = serde_json::json!({
                     "episode": ep, "t": t, "obs": obs, "action": a, "reward": st.reward,
                     "terminated": st.terminated, "truncated": st.truncated, "success": st.info.success.unwrap_or(false),
                     "state": state,
                     "h": mem.iter().map(|m| m.0.clone()).collect::<Vec<_>>(),
                     "c": mem.iter().map(|m| m.1.clone()).collect::<Vec<_>>(),
                 });
+                if let Some(p) = st.info.final_pos {
+                    msg["final_pos"] = serde_json::json!(p);
+                }
+                if st.terminated || st.truncated {
+                    msg["next_obs"] = serde_json::json!(st.obs);
+                    msg["next_state"] = serde_json::json!(env.state());
+                }
                 seq += 1;
                 let now = std::time::SystemTime::now()
                     .duration_since(std::time::UNIX_EPOCH)
