@@ -7,5 +7,6 @@ pub mod info;
 pub mod metrics;
 pub mod nn;
 pub mod replay;
+pub mod report;
 pub mod store;
 pub mod train;

@@ -62,6 +62,27 @@ enum Command {
         #[arg(long, default_value = "auto")]
         device: String,
     },
+    /// The paper's figures and tables from run directories: learning curves, success rates,
+    /// training statistics, cost, return tables (Markdown, CSV), trajectory and memory pictures
+    /// from evaluation recordings, and an index.html showing them all.
+    Report {
+        /// Run directories, folders holding many runs (searched recursively), metrics.mcap
+        /// files, or glob patterns ("runs/pendulum-p/*/seed-*")
+        #[arg(required = true, value_name = "RUN_DIR")]
+        runs: Vec<String>,
+        /// Output folder (created)
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Step budgets of the returns-at-budget table (default: quarters of each env's budget)
+        #[arg(long, value_delimiter = ',')]
+        budgets: Vec<u64>,
+        /// Summarizer layer of the memory pictures (default: the last)
+        #[arg(long)]
+        memory_layer: Option<usize>,
+        /// Episodes drawn per evaluation recording (push-r-bump: one per case)
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
+    },
     /// Export a run's metrics (metrics.mcap) as one CSV per channel, for pandas users.
     Export {
         #[command(subcommand)]
@@ -239,6 +260,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train { resume: Some(dir), device, .. } => resume(&dir, device)?,
         Command::Train { algo, env, config, steps, seed, device, out, sets, resume: None } => {
             train(algo, env, config, steps, seed, device, out, sets)?
+        }
+        Command::Report { runs, out, budgets, memory_layer, episodes } => {
+            let opts = rocp_gpu::report::Options {
+                out: out.clone(),
+                budgets: (!budgets.is_empty()).then_some(budgets),
+                memory_layer,
+                episodes,
+            };
+            let r = rocp_gpu::report::report(&runs, &opts)?;
+            for w in &r.warnings {
+                eprintln!("warning: {w}");
+            }
+            println!(
+                "{} runs in {} experiments: {} files in {} (open {})",
+                r.runs,
+                r.experiments,
+                r.files.len(),
+                out.display(),
+                out.join("index.html").display()
+            );
         }
         Command::Export { what: ExportWhat::Csv { run_dir } } => {
             for p in rocp_gpu::metrics::export_csv(&run_dir)? {
