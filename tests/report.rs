@@ -301,6 +301,7 @@ fn killed_run_and_unreadable_file_still_report() {
     // the figure says how far the killed seed got
     let svg = check_svg(&out.join("curves_push-r-bump.svg"));
     assert!(svg.contains(&format!("records end at step {last_step} of 300 (file cut off")), "note missing");
+    assert!(svg.contains("the curve rests on 1 of 2 seeds"), "thinning note missing");
     check_png(&out.join("curves_push-r-bump.png"));
     let html = std::fs::read_to_string(out.join("index.html")).unwrap();
     assert!(html.contains("not an mcap file") || html.contains("junk"), "warning on the page");

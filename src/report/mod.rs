@@ -76,7 +76,8 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
     for d in &dirs {
         match runs::load_run(d) {
             Ok(r) => loaded.push(r),
-            Err(e) => warnings.push(format!("skipped {}: {e:#}", d.join("metrics.mcap").display())),
+            // the error names the file
+            Err(e) => warnings.push(format!("skipped {}: {e:#}", d.display())),
         }
     }
     let n_runs = loaded.len();
@@ -106,6 +107,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
             })
             .collect();
         let mut notes: Vec<String> = gs.iter().flat_map(|g| g.notes()).collect();
+        notes.extend(gs.iter().zip(&sets).filter_map(|(g, s)| thinning_note(g, &s.points)));
         let refs = reference_lines(&groups, env, &mut notes);
         let caption = format!("{env}: evaluation return (mean over seeds, min–max shaded)");
         let fig = plot::Curves {
@@ -314,6 +316,21 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
     std::fs::write(&index, html::render(&page)).with_context(|| format!("writing {}", index.display()))?;
     files.push(index);
     Ok(Summary { runs: n_runs, experiments: groups.len(), files, warnings })
+}
+
+/// Where a curve's mean and band rest on fewer seeds than the experiment has (seeds that
+/// stopped earlier), say from which step on.
+fn thinning_note(g: &Group, points: &[Point]) -> Option<String> {
+    let all = g.runs.len();
+    let first = points.iter().find(|p| p.n < all)?;
+    let fewest = points.iter().skip_while(|p| p.n == all).map(|p| p.n).min().unwrap_or(first.n);
+    Some(format!(
+        "{}: from step {} on the curve rests on {} of {all} seeds{}",
+        g.label,
+        first.step,
+        first.n,
+        if fewest < first.n { format!(" (at the end {fewest})") } else { String::new() }
+    ))
 }
 
 /// Legend label: the experiment and its seed count.

@@ -233,12 +233,16 @@ where
             .label(r.label.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
+    // the legend goes in the right-hand corner the curves' last third leaves free
+    let late: Vec<f64> =
+        sets.iter().flat_map(|s| &s.points).filter(|p| p.step as f64 > 0.67 * xmax).map(|p| p.mean).collect();
+    let low = !late.is_empty() && late.iter().sum::<f64>() / (late.len() as f64) < 0.5 * (y0 + y1);
     chart
         .configure_series_labels()
         .label_font((FONT, font - 1))
         .background_style(WHITE.mix(0.85))
         .border_style(RGBColor(180, 180, 180))
-        .position(SeriesLabelPosition::LowerRight)
+        .position(if low { SeriesLabelPosition::UpperRight } else { SeriesLabelPosition::LowerRight })
         .draw()?;
     Ok(())
 }

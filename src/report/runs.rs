@@ -170,6 +170,9 @@ pub fn load_run(dir: &Path) -> Result<Run> {
     let path = dir.join("metrics.mcap");
     let (msgs, complete) = metrics::read(&path)?;
     let meta = metrics::metadata(&path).ok();
+    if meta.is_none() && msgs.is_empty() {
+        bail!("{}: not a readable metrics file (no MCAP records in it)", path.display());
+    }
     let from_meta = |k: &str| meta.as_ref().and_then(|m| m.get(k)).cloned();
     let config: toml::Table = match from_meta("config").and_then(|t| t.parse::<toml::Table>().ok()) {
         Some(t) => t,

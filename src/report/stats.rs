@@ -110,10 +110,13 @@ pub fn return_row(g: &Group, budgets: &[u64]) -> ReturnRow {
     }
 }
 
-/// The default step budgets of an env: quarters of the largest configured budget of its runs
-/// (or of the furthest step reached where no config says).
+/// The default step budgets of an env: quarters of the largest budget its runs completed (a
+/// killed run's far-off budget would leave the table empty), or of the furthest step reached
+/// when no run is complete.
 pub fn default_budgets(groups: &[&Group]) -> Vec<u64> {
-    let top = groups.iter().flat_map(|g| &g.runs).map(|r| r.budget.unwrap_or(r.last_step())).max().unwrap_or(0);
+    let runs = || groups.iter().flat_map(|g| &g.runs);
+    let done = runs().filter(|r| r.shortfall().is_none()).map(|r| r.last_step()).max();
+    let top = done.unwrap_or_else(|| runs().map(|r| r.last_step()).max().unwrap_or(0));
     if top == 0 {
         return vec![];
     }
