@@ -45,6 +45,7 @@ pub trait Scalar:
     fn act_exp(self) -> Self;
     /// `tanh` for activations (f32: from `act_exp`, absolute error ≤ 1.2e-7).
     fn act_tanh(self) -> Self;
+    #[inline(always)]
     fn sigmoid(self) -> Self {
         Self::ONE / (Self::ONE + (-self).act_exp())
     }
@@ -156,7 +157,8 @@ pub fn fast_exp_f32(x: f32) -> f32 {
         x
     };
     const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23
-    let n = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
+    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let mut p = 1.987_569_2e-4f32;
     p = p * r + 1.398_199_9e-3;
@@ -165,7 +167,10 @@ pub fn fast_exp_f32(x: f32) -> f32 {
     p = p * r + 0.166_666_65;
     p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits((((n as i32) + 127) << 23) as u32)
+    // 2^n: `shifted`'s mantissa holds n + 2^22 (MAGIC's own mantissa bit), so integer
+    // arithmetic on its bits gives the exponent field; unlike `n as i32`, this vectorises.
+    let bits = shifted.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127) << 23;
+    e * f32::from_bits(bits)
 }
 
 /// `tanh(x) = sign(x)·(1 − 2/(e^{2|x|} + 1))`.
