@@ -7,7 +7,8 @@
 
 mod rnn;
 
-use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 use super::view::{Storage, View};
 use super::{
@@ -16,10 +17,31 @@ use super::{
 };
 
 /// Host memory shared by views.
-pub type CpuStorage<T> = Arc<RwLock<Vec<T>>>;
+pub type CpuStorage<T> = Arc<CpuBuffer<T>>;
 
 /// A view into host memory.
 pub type CpuTensor<T> = View<CpuStorage<T>>;
+
+/// One host buffer and the stamp of its current contents.
+#[derive(Debug)]
+pub struct CpuBuffer<T> {
+    data: RwLock<Vec<T>>,
+    /// Taken from a process-wide counter at creation and at every write access, so equal
+    /// stamps mean equal contents, even for a buffer allocated where a dropped one lived.
+    /// Lets data derived from a tensor (the transposed recurrent weights) be cached.
+    stamp: AtomicU64,
+}
+
+fn next_stamp() -> u64 {
+    static STAMPS: AtomicU64 = AtomicU64::new(0);
+    STAMPS.fetch_add(1, Ordering::Relaxed)
+}
+
+impl<T> CpuBuffer<T> {
+    fn new(data: Vec<T>) -> Arc<Self> {
+        Arc::new(CpuBuffer { data: RwLock::new(data), stamp: AtomicU64::new(next_stamp()) })
+    }
+}
 
 impl<T> Storage for CpuStorage<T> {
     fn same(&self, other: &Self) -> bool {
@@ -32,10 +54,17 @@ impl<T: Scalar> View<CpuStorage<T>> {
         self.offset..self.offset + self.len()
     }
     fn r(&self) -> RwLockReadGuard<'_, Vec<T>> {
-        self.storage.try_read().expect("tensor is being written by the same op (aliasing)")
+        self.storage.data.try_read().expect("tensor is being written by the same op (aliasing)")
     }
     fn w(&self) -> RwLockWriteGuard<'_, Vec<T>> {
-        self.storage.try_write().expect("tensor is being read by the same op (aliasing)")
+        let g = self.storage.data.try_write().expect("tensor is being read by the same op (aliasing)");
+        // under the write lock, so a reader holding the read lock sees the stamp of what it reads
+        self.storage.stamp.store(next_stamp(), Ordering::Relaxed);
+        g
+    }
+    /// Stamp of the contents (read it while holding `r()`).
+    fn stamp(&self) -> u64 {
+        self.storage.stamp.load(Ordering::Relaxed)
     }
 }
 
@@ -46,17 +75,72 @@ fn no_alias<T: Scalar>(op: &str, out: &CpuTensor<T>, inputs: &[&CpuTensor<T>]) {
     }
 }
 
-#[derive(Default)]
 pub struct CpuBackend<T: Scalar = f32> {
-    _t: std::marker::PhantomData<T>,
+    /// Transposed recurrent weights, most recently used first (see `rnn.rs`).
+    transposed: Mutex<Vec<Transposed<T>>>,
+    /// Per-step working memory of the recurrent steps.
+    scratch: Mutex<Vec<T>>,
+}
+
+/// `W_hhᵀ` of every module (`[M, H, G·H]`) of the weights at `key` (storage, offset, length)
+/// as they were at `stamp`.
+struct Transposed<T> {
+    key: (usize, usize, usize),
+    stamp: u64,
+    data: Arc<Vec<T>>,
+}
+
+/// Transposed weights kept: a few networks' layers; older entries are dropped.
+const TRANSPOSED_KEPT: usize = 16;
+
+impl<T: Scalar> Default for CpuBackend<T> {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 impl<T: Scalar> CpuBackend<T> {
     pub fn new() -> Self {
-        CpuBackend { _t: std::marker::PhantomData }
+        CpuBackend { transposed: Mutex::new(Vec::new()), scratch: Mutex::new(Vec::new()) }
     }
     pub fn describe_static(&self) -> String {
         format!("cpu ({}, {} threads for large matrix products)", T::NAME, gemm_threads())
+    }
+
+    /// `w` (`[M, rows, cols]`) transposed per module to `[M, cols, rows]`, from the cache while
+    /// `w`'s storage has not been written since.
+    fn transposed(&self, w: &CpuTensor<T>, modules: usize, rows: usize, cols: usize) -> Arc<Vec<T>> {
+        let wd = w.r();
+        let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len());
+        let stamp = w.stamp();
+        let mut cache = self.transposed.lock().unwrap();
+        if let Some(i) = cache.iter().position(|e| e.key == key) {
+            let e = cache.remove(i);
+            if e.stamp == stamp {
+                let data = e.data.clone();
+                cache.insert(0, e);
+                return data;
+            }
+        }
+        let src = &wd[w.range()];
+        let mut data = vec![T::ZERO; src.len()];
+        for md in 0..modules {
+            let (s, d) = (&src[md * rows * cols..][..rows * cols], &mut data[md * rows * cols..][..rows * cols]);
+            // in 16x16 tiles, so both sides stay in cache lines
+            for r0 in (0..rows).step_by(16) {
+                for c0 in (0..cols).step_by(16) {
+                    for r in r0..(r0 + 16).min(rows) {
+                        for c in c0..(c0 + 16).min(cols) {
+                            d[c * rows + r] = s[r * cols + c];
+                        }
+                    }
+                }
+            }
+        }
+        let data = Arc::new(data);
+        cache.insert(0, Transposed { key, stamp, data: data.clone() });
+        cache.truncate(TRANSPOSED_KEPT);
+        data
     }
 }
 
@@ -78,12 +162,12 @@ impl<T: Scalar> Backend for CpuBackend<T> {
 
     fn zeros(&self, shape: &[usize]) -> CpuTensor<T> {
         let n = shape.iter().product();
-        View::new(Arc::new(RwLock::new(vec![T::ZERO; n])), shape)
+        View::new(CpuBuffer::new(vec![T::ZERO; n]), shape)
     }
 
     fn from_host(&self, data: &[T], shape: &[usize]) -> CpuTensor<T> {
         assert_eq!(data.len(), shape.iter().product::<usize>(), "from_host: {} values for shape {shape:?}", data.len());
-        View::new(Arc::new(RwLock::new(data.to_vec())), shape)
+        View::new(CpuBuffer::new(data.to_vec()), shape)
     }
 
     fn write(&self, t: &CpuTensor<T>, data: &[T]) {
@@ -371,11 +455,11 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T>>) {
-        rnn::step(shape, t, f);
+        rnn::step(self, shape, t, f);
     }
 
     fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
-        rnn::step_backward(shape, t, g);
+        rnn::step_backward(self, shape, t, g);
     }
 }
 
