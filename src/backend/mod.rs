@@ -355,6 +355,21 @@ pub trait Backend {
     /// da[t+1]·W_hh (+ carry)`, then the gate gradients of step `t` into `dxp[t]` (`da[t]`) and
     /// the new `carry`.
     fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<Self::Tensor>);
+
+    /// Every step of a recurrent layer forward, `t = 0 … T−1` ([`Backend::rnn_step`] each).
+    /// One call per layer lets an executor keep its threads across steps (the CPU does).
+    fn rnn_forward(&self, shape: &RnnShape, f: &RnnForward<Self::Tensor>) {
+        for t in 0..shape.steps {
+            self.rnn_step(shape, t, f);
+        }
+    }
+
+    /// Every BPTT step, `t = T−1 … 0` ([`Backend::rnn_step_backward`] each).
+    fn rnn_backward(&self, shape: &RnnShape, g: &RnnBackward<Self::Tensor>) {
+        for t in (0..shape.steps).rev() {
+            self.rnn_step_backward(shape, t, g);
+        }
+    }
 }
 
 /// Number of modules and the matrix shape `(rows, cols)` of a tensor: a 2-D tensor is one

@@ -3,8 +3,9 @@
 //! Q2, targets, seeds) in every dispatch.
 //!
 //! Per layer the forward pass is one GEMM for the input projection of all steps, then one fused
-//! dispatch per step (`Backend::rnn_step`). BPTT is one fused dispatch per step in reverse time
-//! (`Backend::rnn_step_backward`), then the weight gradients as GEMMs over all steps at once.
+//! dispatch per step (`Backend::rnn_forward`: `rnn_step` for every step). BPTT is one fused
+//! dispatch per step in reverse time (`Backend::rnn_backward`), then the weight gradients as
+//! GEMMs over all steps at once.
 //! Sequences are time-major: `x` is `[Mx, T, B, in]` (Mx = 1: one input shared by all modules),
 //! outputs are `[M, T, B, H]`. Parameter names are `torch.nn.LSTM`'s: `weight_ih_l{k}`
 //! `[G·H, in]`, `weight_hh_l{k}` `[G·H, H]`, `bias_ih_l{k}`, `bias_hh_l{k}` (module dim first).
@@ -170,9 +171,7 @@ impl Rnn {
                 cs: lstm.then_some(&cs),
                 cache: (keep && self.cell != Cell::Vrnn).then_some(&cache),
             };
-            for step in 0..t {
-                be.rnn_step(&shape, step, &f);
-            }
+            be.rnn_forward(&shape, &f);
             // contiguous outputs [M, T, B, H] for the next layer and the heads
             let out = lw.out.sub(0, &[m, t, b, h]);
             for md in 0..m {
@@ -231,9 +230,7 @@ impl Rnn {
                 da: gru.then_some(&da),
                 carry: &carry,
             };
-            for step in (0..t).rev() {
-                be.rnn_step_backward(&shape, step, &g);
-            }
+            be.rnn_backward(&shape, &g);
             let rec = if gru { &da } else { &dxp };
             let (in_dim, input) = if l == 0 {
                 (self.input, x.reshape(&[x.len() / (t * b * self.input), t * b, self.input]))

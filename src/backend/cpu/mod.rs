@@ -78,8 +78,6 @@ fn no_alias<T: Scalar>(op: &str, out: &CpuTensor<T>, inputs: &[&CpuTensor<T>]) {
 pub struct CpuBackend<T: Scalar = f32> {
     /// Transposed recurrent weights, most recently used first (see `rnn.rs`).
     transposed: Mutex<Vec<Transposed<T>>>,
-    /// Per-step working memory of the recurrent steps.
-    scratch: Mutex<Vec<T>>,
 }
 
 /// `W_hhᵀ` of every module (`[M, H, G·H]`) of the weights at `key` (storage, offset, length)
@@ -101,7 +99,7 @@ impl<T: Scalar> Default for CpuBackend<T> {
 
 impl<T: Scalar> CpuBackend<T> {
     pub fn new() -> Self {
-        CpuBackend { transposed: Mutex::new(Vec::new()), scratch: Mutex::new(Vec::new()) }
+        CpuBackend { transposed: Mutex::new(Vec::new()) }
     }
     pub fn describe_static(&self) -> String {
         format!("cpu ({}, {} threads for large matrix products)", T::NAME, gemm_threads())
@@ -455,11 +453,19 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T>>) {
-        rnn::step(self, shape, t, f);
+        rnn::forward(self, shape, t..t + 1, f);
     }
 
     fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
-        rnn::step_backward(self, shape, t, g);
+        rnn::backward(shape, t..t + 1, g);
+    }
+
+    fn rnn_forward(&self, shape: &RnnShape, f: &RnnForward<CpuTensor<T>>) {
+        rnn::forward(self, shape, 0..shape.steps, f);
+    }
+
+    fn rnn_backward(&self, shape: &RnnShape, g: &RnnBackward<CpuTensor<T>>) {
+        rnn::backward(shape, 0..shape.steps, g);
     }
 }
 

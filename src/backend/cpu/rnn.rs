@@ -1,24 +1,28 @@
-//! The CPU twin of `shaders/rnn.wgsl`: one recurrent step forward and one BPTT step backward.
+//! The CPU twin of `shaders/rnn.wgsl`: a recurrent layer's steps forward and its BPTT steps
+//! backward, one call per unroll.
 //!
-//! A step is cut into tasks of (module, block of hidden units) that run in parallel on rayon's
-//! pool: each task does the recurrent product of its units with the GEMM, then their gate math
-//! as plain loops over units, in the same order as the shader. Tasks write disjoint units, and
-//! nothing a task writes is read by another within the step.
+//! Each step is cut into tasks of (module, block of hidden units): a task does the recurrent
+//! product of its units with the GEMM, then their gate math as plain loops over units, in the
+//! same order as the shader. With several threads, each owns a fixed share of the tasks for the
+//! whole unroll (its weights stay in its cache) and the threads meet at a barrier after every
+//! step. Tasks write disjoint units, and nothing a task writes in a step is read by another
+//! task before the barrier: that is what makes the shared buffers below sound.
 //!
 //! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh (`[H, G·H]`, cached by the
 //! backend until the weights are written): at B = 10 rows the GEMM is 3-4x faster with its
 //! right operand `[K, N]` than with it as Bᵀ. The backward product `da·W_hh` already is `[K, N]`.
 
-use rayon::prelude::*;
+use std::ops::Range;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
 use super::{CpuBackend, CpuTensor, Scalar};
 use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape};
 
-/// A buffer the tasks of one step share (see the module note for why this is sound).
+/// A buffer the step threads share (see the module note for why this is sound).
 #[derive(Clone, Copy)]
 struct Shared<T>(*mut T, usize);
 
-// SAFETY: tasks only touch disjoint ranges (module note), the data itself is Send + Sync.
+// SAFETY: threads only touch disjoint ranges between barriers (module note).
 unsafe impl<T: Send> Send for Shared<T> {}
 unsafe impl<T: Sync> Sync for Shared<T> {}
 
@@ -39,62 +43,180 @@ impl<T> Shared<T> {
     }
 }
 
-/// Hidden-unit blocks per module: enough tasks to keep every thread busy with equal shares
-/// (M = 5 on 2 threads: 2 blocks each), none on small steps, where a fork costs more than it saves.
-fn blocks(s: &RnnShape) -> usize {
-    let threads = rayon::current_num_threads();
-    if threads == 1 || s.modules * s.batch * s.gh() * s.hidden < 1 << 20 {
-        return 1;
-    }
-    let gcd = (1..=threads.min(s.modules)).rev().find(|d| threads % d == 0 && s.modules % d == 0).unwrap();
-    (threads / gcd).min(s.hidden / 16).max(1)
+/// How each step is cut: every module's units in `blocks` blocks of at most `block` units,
+/// task `i` being block `i % blocks` of module `i / blocks`; run on up to `threads` threads.
+struct Plan {
+    threads: usize,
+    modules: usize,
+    blocks: usize,
+    block: usize,
+    hidden: usize,
 }
 
-/// Runs the tasks `0..n` (in parallel when there are several).
-fn run_tasks(n: usize, task: impl Fn(usize) + Sync + Send) {
-    if n == 1 {
-        task(0)
-    } else {
-        (0..n).into_par_iter().for_each(task)
+impl Plan {
+    fn new(s: &RnnShape, steps: usize) -> Plan {
+        let threads = rayon::current_num_threads();
+        // Threads only pay on long unrolls of big steps: a step of B·G·H·H = 2.6M multiply-adds
+        // takes ~50 µs, starting the threads about as long, once per unroll.
+        let big = s.modules * s.batch * s.gh() * s.hidden >= 1 << 20 && steps >= 8;
+        let threads = if big { threads } else { 1 };
+        // about 4 tasks per thread so that shares even out, but no block under 64 units, where
+        // the GEMM gets slower
+        let blocks = (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1);
+        let blocks = if threads == 1 { 1 } else { blocks };
+        Plan { threads, modules: s.modules, blocks, block: s.hidden.div_ceil(blocks), hidden: s.hidden }
+    }
+    fn tasks(&self) -> usize {
+        self.modules * self.blocks
+    }
+    /// Module and units of task `i`.
+    fn task(&self, i: usize) -> (usize, Range<usize>) {
+        let blk = i % self.blocks;
+        (i / self.blocks, blk * self.block..((blk + 1) * self.block).min(self.hidden))
     }
 }
 
-/// Compiles `$body` (an `#[inline(always)]` function) a second time for AVX2+FMA and calls that
-/// version when the CPU has them: the activations' exp polynomial then runs 8 lanes wide (the
-/// portable x86-64 build has SSE2 only). Results are the same either way, since Rust never
-/// fuses `a·b + c` by itself.
-macro_rules! simd_dispatch {
-    ($name:ident, $body:ident, $ctx:ident) => {
-        fn $name<T: Scalar>(ctx: &$ctx<'_, T>, md: usize, j0: usize, j1: usize) {
+/// Runs `task(t, i, scratch)` for every task `i` of every step `t` in `steps`, step after step,
+/// on `plan.threads` threads (the caller is one; each has its own `scratch()`).
+///
+/// A step's tasks go to whichever thread claims them first, and only the caller waits for a
+/// step to finish: a helper thread that the OS has put aside (the machine is shared) delays
+/// the caller only while it holds a claimed task, never because it is late. Helpers spin
+/// between steps: a step is shorter than waking a sleeping thread.
+fn run_steps<S>(
+    plan: &Plan,
+    steps: impl Iterator<Item = usize>,
+    scratch: impl Fn() -> S + Sync,
+    task: impl Fn(usize, usize, &mut S) + Sync,
+) {
+    let n = plan.tasks();
+    if plan.threads == 1 {
+        let mut sc = scratch();
+        for t in steps {
+            for i in 0..n {
+                task(t, i, &mut sc);
+            }
+        }
+        return;
+    }
+    // `next` = step << 32 | next unclaimed task (no step yet: all ones); `done` counts the
+    // step's finished tasks
+    let next = AtomicU64::new(u64::MAX);
+    let done = AtomicUsize::new(0);
+    let (finished, failed) = (AtomicBool::new(false), AtomicBool::new(false));
+    // claims and runs tasks of the current step until none is left
+    let work = |sc: &mut S| loop {
+        let c = next.fetch_add(1, Ordering::AcqRel);
+        let (t, i) = ((c >> 32) as usize, (c & 0xffff_ffff) as usize);
+        if i >= n {
+            return;
+        }
+        task(t, i, sc);
+        done.fetch_add(1, Ordering::Release);
+    };
+    std::thread::scope(|sc| {
+        for _ in 1..plan.threads {
+            sc.spawn(|| {
+                let _guard = SetOnPanic(&failed);
+                let mut s = scratch();
+                let mut seen = u64::MAX; // in the high bits, the step last found exhausted
+                let mut idle = 0u32;
+                while !finished.load(Ordering::Acquire) && !failed.load(Ordering::Relaxed) {
+                    let c = next.load(Ordering::Acquire);
+                    if c >> 32 != seen >> 32 {
+                        seen = c;
+                        idle = 0;
+                        work(&mut s);
+                    } else if idle < 1000 {
+                        idle += 1;
+                        std::hint::spin_loop();
+                    } else {
+                        // no new step for a while: the caller is slow (busy machine) or alone;
+                        // being late costs nothing here, so leave the core to others
+                        std::thread::yield_now();
+                    }
+                }
+            });
+        }
+        let _guard = SetOnPanic(&failed);
+        let _finish = SetOnDrop(&finished);
+        let mut s = scratch();
+        for t in steps {
+            done.store(0, Ordering::Relaxed);
+            next.store((t as u64) << 32, Ordering::Release);
+            work(&mut s);
+            let mut spins = 0u32;
+            let waiting = std::time::Instant::now();
+            while done.load(Ordering::Acquire) < n {
+                assert!(!failed.load(Ordering::Relaxed), "rnn: a step thread panicked");
+                std::hint::spin_loop();
+                spins += 1;
+                // A task lasts tens of microseconds: a helper this late lost its core to another
+                // process. The caller then goes on alone (helpers stop at their next claim),
+                // so a busy machine costs one such wait per unroll, not one per step.
+                if spins % 256 == 0 && waiting.elapsed() > std::time::Duration::from_millis(1) {
+                    finished.store(true, Ordering::Release);
+                }
+            }
+        }
+    });
+}
+
+/// Sets its flag when dropped during a panic: no thread then waits for the one unwinding.
+struct SetOnPanic<'a>(&'a AtomicBool);
+
+impl Drop for SetOnPanic<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.store(true, Ordering::Relaxed);
+        }
+    }
+}
+
+/// Sets its flag when dropped (the helpers' signal to stop, also when the caller unwinds).
+struct SetOnDrop<'a>(&'a AtomicBool);
+
+impl Drop for SetOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
+    }
+}
+
+/// Defines `$name` with the arguments of `$body` (an `#[inline(always)]` fn), which calls a copy
+/// of `$body` compiled for AVX-512 or AVX2+FMA when the CPU has them: the activations' exp
+/// polynomial then runs 16 or 8 lanes wide (the portable x86-64 build has SSE2 only). Results
+/// are the same on every path, since Rust never fuses `a·b + c` by itself.
+macro_rules! multiversion {
+    (fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
+        fn $name<T: Scalar>($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx2,fma")]
-                fn avx512<T: Scalar>(ctx: &$ctx<'_, T>, md: usize, j0: usize, j1: usize) {
-                    $body(ctx, md, j0, j1)
+                fn avx512<T: Scalar>($($arg: $ty),*) {
+                    $body($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                fn avx2<T: Scalar>(ctx: &$ctx<'_, T>, md: usize, j0: usize, j1: usize) {
-                    $body(ctx, md, j0, j1)
+                fn avx2<T: Scalar>($($arg: $ty),*) {
+                    $body($($arg),*)
                 }
                 if std::is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU has the features `avx512` was compiled for.
-                    return unsafe { avx512(ctx, md, j0, j1) };
+                    return unsafe { avx512($($arg),*) };
                 }
                 if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                     // SAFETY: as above
-                    return unsafe { avx2(ctx, md, j0, j1) };
+                    return unsafe { avx2($($arg),*) };
                 }
             }
-            $body(ctx, md, j0, j1)
+            $body($($arg),*)
         }
     };
 }
 
-/// Everything a forward task reads and writes (slices of whole tensor views, so indices are
+/// Everything the forward steps read and write (slices of whole tensor views, so indices are
 /// relative to the views).
 struct Fwd<'a, T> {
     s: &'a RnnShape,
-    t: usize,
     xp: &'a [T],
     bias: &'a [T],
     /// `[M, H, G·H]`
@@ -102,59 +224,60 @@ struct Fwd<'a, T> {
     hs: Shared<T>,
     cs: Option<Shared<T>>,
     cache: Option<Shared<T>>,
-    /// per task `[B, max(G, cache width), units]`
-    scratch: Shared<T>,
-    block: usize,
 }
 
-pub(super) fn step<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T>>) {
-    s.check_forward(t, f);
-    let (m, b, h, gh) = (s.modules, s.batch, s.hidden, s.gh());
+/// Forward steps `steps` (in order): `a = xp[t] + b_hh + hs[t]·W_hhᵀ`, the gates, `hs[t+1]`
+/// (LSTM `cs[t+1]`), and the activations into `cache[t]` if there is one.
+pub(super) fn forward<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, steps: Range<usize>, f: &RnnForward<CpuTensor<T>>) {
+    if steps.is_empty() {
+        return;
+    }
+    s.check_forward(steps.end - 1, f);
+    let (m, h, gh) = (s.modules, s.hidden, s.gh());
     let wt = be.transposed(f.w_hh, m, gh, h);
     let (xp, bias) = (f.xp.r(), f.b_hh.r());
     let mut hs = f.hs.w();
     let mut cs = f.cs.map(|c| c.w());
     let mut cache = f.cache.map(|c| c.w());
-    let nblk = blocks(s);
-    let block = h.div_ceil(nblk);
-    let mut scratch = be.scratch.lock().unwrap();
-    scratch.resize(m * nblk * b * s.cell.gates().max(s.cell.cache_width()) * block, T::ZERO);
     let ctx = Fwd {
         s,
-        t,
         xp: &xp[f.xp.range()],
         bias: &bias[f.b_hh.range()],
         wt: &wt,
         hs: Shared::new(&mut hs[f.hs.range()]),
         cs: cs.as_mut().map(|c| Shared::new(&mut c[f.cs.unwrap().range()])),
         cache: cache.as_mut().map(|c| Shared::new(&mut c[f.cache.unwrap().range()])),
-        scratch: Shared::new(&mut scratch),
-        block,
     };
-    run_tasks(m * nblk, |i| {
-        let (md, blk) = (i / nblk, i % nblk);
-        forward_task(&ctx, md, blk * block, ((blk + 1) * block).min(h));
-    });
+    let plan = Plan::new(s, steps.len());
+    // per row the G products, then the cache's extra block (GRU)
+    let width = s.batch * s.cell.gates().max(s.cell.cache_width()) * plan.block;
+    run_steps(
+        &plan,
+        steps,
+        || vec![T::ZERO; width],
+        |t, i, scratch| {
+            let (md, units) = plan.task(i);
+            forward_task(&ctx, t, md, units, scratch)
+        },
+    );
 }
 
-simd_dispatch!(forward_task, forward_task_body, Fwd);
+multiversion!(fn forward_task(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) => forward_task_body);
 
-/// Units `j0..j1` of module `md`: `a = xp[t] + b_hh + hs[t]·W_hhᵀ`, the gates, `hs[t+1]`
-/// (LSTM `cs[t+1]`), and the activations into `cache[t]`.
+/// Units `units` of module `md` at step `t`.
 #[inline(always)]
-fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, md: usize, j0: usize, j1: usize) {
-    let Fwd { s, t, .. } = *ctx;
+fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) {
+    let s = ctx.s;
     let (tt, b, h, gh, g, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.gates(), s.cell.cache_width());
-    let wd = g.max(cw); // scratch blocks per row: the G products, then the cache's extra one (GRU)
-    let n = j1 - j0;
-    let task = md * h.div_ceil(ctx.block) + j0 / ctx.block;
-    let row_of = |md: usize, t: usize| (md * (tt + 1) + t) * b * h; // in hs and cs
-                                                                    // SAFETY (all `get`/`get_mut` below): this task alone touches units j0..j1 of module md at
-                                                                    // step t+1 and its scratch; hs[t] and cs[t] are only read during the step.
-    let a = unsafe { ctx.scratch.get_mut(task * b * wd * ctx.block, b * wd * n) };
-    let h_prev = unsafe { ctx.hs.get(row_of(md, t), b * h) };
+    let (j0, n) = (units.start, units.len());
+    let wd = g.max(cw);
+    let a = &mut scratch[..b * wd * n];
+    let state = |md: usize, t: usize| (md * (tt + 1) + t) * b * h; // row 0 of hs[t], cs[t]
+                                                                   // SAFETY (every `get`, `get_mut` below): this task alone writes units j0..j1 of module md
+                                                                   // at step t+1; step t is only read.
+    let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
     for k in 0..g {
-        // SAFETY: bounds are the shapes check_forward verified; `a` is this task's scratch.
+        // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
         unsafe {
             T::gemm_raw(
                 b,
@@ -179,12 +302,12 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, md: usize, j0: usize, j1: usiz
         let xo = ((md * tt + t) * b + r) * gh + j0;
         let x = |k: usize| &ctx.xp[xo + k * h..][..n];
         let ar = &mut a[r * wd * n..(r + 1) * wd * n];
-        let hn = unsafe { ctx.hs.get_mut(row_of(md, t + 1) + r * h + j0, n) };
+        let hn = unsafe { ctx.hs.get_mut(state(md, t + 1) + r * h + j0, n) };
         match s.cell {
             Cell::Lstm => {
                 let cs = ctx.cs.unwrap();
-                let c_prev = unsafe { cs.get(row_of(md, t) + r * h + j0, n) };
-                let c_next = unsafe { cs.get_mut(row_of(md, t + 1) + r * h + j0, n) };
+                let c_prev = unsafe { cs.get(state(md, t) + r * h + j0, n) };
+                let c_next = unsafe { cs.get_mut(state(md, t + 1) + r * h + j0, n) };
                 let (ai, rest) = ar.split_at_mut(n);
                 let (af, rest) = rest.split_at_mut(n);
                 let (ag, ao) = rest.split_at_mut(n);
@@ -199,9 +322,7 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, md: usize, j0: usize, j1: usiz
                 let (x, bias) = ([x(0), x(1), x(2)], [bias(0), bias(1), bias(2)]);
                 gru_units(ar_, az, an, a_rec, x, bias, hp, hn);
             }
-            Cell::Vrnn => {
-                vrnn_units(ar, x(0), bias(0), hn);
-            }
+            Cell::Vrnn => vrnn_units(ar, x(0), bias(0), hn),
         }
         if let Some(cache) = ctx.cache {
             let co = ((md * tt + t) * b + r) * cw * h + j0;
@@ -210,58 +331,6 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, md: usize, j0: usize, j1: usiz
             }
         }
     }
-}
-
-/// Everything a backward task reads and writes (slices of whole tensor views).
-struct Bwd<'a, T> {
-    s: &'a RnnShape,
-    t: usize,
-    dh_out: &'a [T],
-    mask: Option<&'a [T]>,
-    w: &'a [T],
-    hs: &'a [T],
-    cs: Option<&'a [T]>,
-    cache: &'a [T],
-    dxp: Shared<T>,
-    da: Option<Shared<T>>,
-    carry: Shared<T>,
-    /// per task `[B, units]`
-    scratch: Shared<T>,
-    block: usize,
-}
-
-pub(super) fn step_backward<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
-    s.check_backward(t, g);
-    let (m, b, h) = (s.modules, s.batch, s.hidden);
-    let (dh_out, w, hs, cache) = (g.dh_out.r(), g.w_hh.r(), g.hs.r(), g.cache.r());
-    let mask = g.mask.map(|m| m.r());
-    let cs = g.cs.map(|c| c.r());
-    let mut dxp = g.dxp.w();
-    let mut da = g.da.map(|d| d.w());
-    let mut carry = g.carry.w();
-    let nblk = blocks(s);
-    let block = h.div_ceil(nblk);
-    let mut scratch = be.scratch.lock().unwrap();
-    scratch.resize(m * nblk * b * block, T::ZERO);
-    let ctx = Bwd {
-        s,
-        t,
-        dh_out: &dh_out[g.dh_out.range()],
-        mask: mask.as_ref().map(|v| &v[g.mask.unwrap().range()]),
-        w: &w[g.w_hh.range()],
-        hs: &hs[g.hs.range()],
-        cs: cs.as_ref().map(|v| &v[g.cs.unwrap().range()]),
-        cache: &cache[g.cache.range()],
-        dxp: Shared::new(&mut dxp[g.dxp.range()]),
-        da: da.as_mut().map(|v| Shared::new(&mut v[g.da.unwrap().range()])),
-        carry: Shared::new(&mut carry[g.carry.range()]),
-        scratch: Shared::new(&mut scratch),
-        block,
-    };
-    run_tasks(m * nblk, |i| {
-        let (md, blk) = (i / nblk, i % nblk);
-        backward_task(&ctx, md, blk * block, ((blk + 1) * block).min(h));
-    });
 }
 
 // The gate loops take their slices as separate arguments: `&mut` arguments tell the compiler
@@ -337,23 +406,72 @@ fn vrnn_units<T: Scalar>(a: &[T], x: &[T], bias: &[T], h: &mut [T]) {
     }
 }
 
-simd_dispatch!(backward_task, backward_task_body, Bwd);
+/// Everything the backward steps read and write (slices of whole tensor views).
+struct Bwd<'a, T> {
+    s: &'a RnnShape,
+    dh_out: &'a [T],
+    mask: Option<&'a [T]>,
+    w: &'a [T],
+    hs: &'a [T],
+    cs: Option<&'a [T]>,
+    cache: &'a [T],
+    dxp: Shared<T>,
+    da: Option<Shared<T>>,
+    carry: Shared<T>,
+}
 
-/// Units `j0..j1` of module `md`: `dh = mask·dh_out[t] + da[t+1]·W_hh`, then the gate
+/// BPTT steps `steps`, last first: `dh = mask·dh_out[t] + da[t+1]·W_hh`, then the gate
 /// gradients into `dxp[t]` (GRU also `da[t]`) and the new `carry`.
+pub(super) fn backward<T: Scalar>(s: &RnnShape, steps: Range<usize>, g: &RnnBackward<CpuTensor<T>>) {
+    if steps.is_empty() {
+        return;
+    }
+    s.check_backward(steps.end - 1, g);
+    let (dh_out, w, hs, cache) = (g.dh_out.r(), g.w_hh.r(), g.hs.r(), g.cache.r());
+    let mask = g.mask.map(|m| m.r());
+    let cs = g.cs.map(|c| c.r());
+    let mut dxp = g.dxp.w();
+    let mut da = g.da.map(|d| d.w());
+    let mut carry = g.carry.w();
+    let ctx = Bwd {
+        s,
+        dh_out: &dh_out[g.dh_out.range()],
+        mask: mask.as_ref().map(|v| &v[g.mask.unwrap().range()]),
+        w: &w[g.w_hh.range()],
+        hs: &hs[g.hs.range()],
+        cs: cs.as_ref().map(|v| &v[g.cs.unwrap().range()]),
+        cache: &cache[g.cache.range()],
+        dxp: Shared::new(&mut dxp[g.dxp.range()]),
+        da: da.as_mut().map(|v| Shared::new(&mut v[g.da.unwrap().range()])),
+        carry: Shared::new(&mut carry[g.carry.range()]),
+    };
+    let plan = Plan::new(s, steps.len());
+    run_steps(
+        &plan,
+        steps.rev(),
+        || vec![T::ZERO; s.batch * plan.block],
+        |t, i, scratch| {
+            let (md, units) = plan.task(i);
+            backward_task(&ctx, t, md, units, scratch)
+        },
+    );
+}
+
+multiversion!(fn backward_task(ctx: &Bwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) => backward_task_body);
+
+/// Units `units` of module `md` at step `t`.
 #[inline(always)]
-fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, md: usize, j0: usize, j1: usize) {
-    let Bwd { s, t, .. } = *ctx;
+fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) {
+    let s = ctx.s;
     let (tt, b, h, gh, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.cache_width());
-    let n = j1 - j0;
-    let task = md * h.div_ceil(ctx.block) + j0 / ctx.block;
-    // SAFETY (all `get`/`get_mut` below): this task alone touches units j0..j1 of module md at
-    // step t (dxp, da, carry) and its scratch; step t+1 is only read during the step.
-    let dh = unsafe { ctx.scratch.get_mut(task * b * ctx.block, b * n) };
+    let (j0, n) = (units.start, units.len());
+    let dh = &mut scratch[..b * n];
+    // SAFETY (every `get`, `get_mut` below): this task alone writes units j0..j1 of module md
+    // at step t (dxp, da) and in carry; step t+1 is only read.
     if t + 1 < tt {
         let rec = ctx.da.unwrap_or(ctx.dxp);
         let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
-        // SAFETY: bounds are the shapes check_backward verified; `dh` is this task's scratch.
+        // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
         unsafe {
             T::gemm_raw(
                 b,
@@ -384,7 +502,7 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, md: usize, j0: usize, j1: usi
         let xi = ((md * tt + t) * b + r) * gh + j0;
         let dx = |k: usize| unsafe { ctx.dxp.get_mut(xi + k * h, n) };
         let carry = unsafe { ctx.carry.get_mut((md * b + r) * h + j0, n) };
-        let so = ((md * (tt + 1) + t) * b + r) * h + j0; // hs[t], cs[t] (hs[t+1] is b·h further)
+        let so = ((md * (tt + 1) + t) * b + r) * h + j0; // hs[t], cs[t] (step t+1 is b·h further)
         match s.cell {
             Cell::Lstm => {
                 let cs = ctx.cs.unwrap();
@@ -394,7 +512,6 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, md: usize, j0: usize, j1: usi
             }
             Cell::Gru => {
                 let da = ctx.da.unwrap();
-                // SAFETY: as dx, in da
                 let da = |k: usize| unsafe { da.get_mut(xi + k * h, n) };
                 let gates = [gate(0), gate(1), gate(2), gate(3)];
                 let hp = &ctx.hs[so..][..n];
