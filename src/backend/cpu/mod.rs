@@ -142,11 +142,13 @@ impl<T: Scalar> CpuBackend<T> {
     }
 }
 
-fn act<T: Scalar>(a: Act, x: T) -> T {
-    match a {
-        Act::Identity => x,
-        Act::Relu => x.relu(),
-        Act::Tanh => x.act_tanh(),
+/// `y = act(y + bias)` on every row of `c`.
+#[inline(always)]
+fn epilogue<T: Scalar>(c: &mut [T], bias: &[T], act: impl Fn(T) -> T) {
+    for row in c.chunks_exact_mut(bias.len()) {
+        for (y, &b) in row.iter_mut().zip(bias) {
+            *y = act(*y + b);
+        }
     }
 }
 
@@ -233,19 +235,16 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                     );
                 }
             }
-            if let Some(bias) = bias {
-                let bb = bias.r();
-                let bo = bias.offset + md * geo.bias_module_stride;
-                let brow = &bb[bo..bo + n];
-                for row in c.chunks_exact_mut(n) {
-                    for (y, &b) in row.iter_mut().zip(brow) {
-                        *y = act(g.act, *y + b);
-                    }
-                }
-            } else if g.act != Act::Identity {
-                for y in c.iter_mut() {
-                    *y = act(g.act, *y);
-                }
+            // the activation chosen outside the loops, so they vectorise
+            let bb = bias.map(|b| b.r());
+            let brow = bias.zip(bb.as_ref()).map(|(b, bb)| &bb[b.offset + md * geo.bias_module_stride..][..n]);
+            match (brow, g.act) {
+                (Some(brow), Act::Identity) => epilogue(c, brow, |y| y),
+                (Some(brow), Act::Relu) => epilogue(c, brow, T::relu),
+                (Some(brow), Act::Tanh) => epilogue(c, brow, T::act_tanh),
+                (None, Act::Identity) => {}
+                (None, Act::Relu) => c.iter_mut().for_each(|y| *y = y.relu()),
+                (None, Act::Tanh) => c.iter_mut().for_each(|y| *y = y.act_tanh()),
             }
         }
     }
