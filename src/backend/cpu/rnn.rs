@@ -1,216 +1,599 @@
-//! The CPU twin of `shaders/rnn.wgsl`: one recurrent step forward and one BPTT step backward.
-//! The recurrent product goes to the GEMM; the gate math is a plain loop per hidden unit, in
-//! the same order as the shader.
+//! The CPU twin of `shaders/rnn.wgsl`: a recurrent layer's steps forward and its BPTT steps
+//! backward, one call per unroll.
+//!
+//! Each step is cut into tasks of (module, block of hidden units): a task does the recurrent
+//! product of its units with the GEMM, then their gate math as plain loops over units, in the
+//! same order as the shader. With several threads, each owns a fixed share of the tasks for the
+//! whole unroll (its weights stay in its cache) and the threads meet at a barrier after every
+//! step. Tasks write disjoint units, and nothing a task writes in a step is read by another
+//! task before the barrier: that is what makes the shared buffers below sound.
+//!
+//! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh (`[H, G·H]`, cached by the
+//! backend until the weights are written): at B = 10 rows the GEMM is 3-4x faster with its
+//! right operand `[K, N]` than with it as Bᵀ. The backward product `da·W_hh` already is `[K, N]`.
 
-use super::{CpuTensor, Scalar};
+use std::ops::Range;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+
+use super::{CpuBackend, CpuTensor, Scalar};
 use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape};
 
-fn sig<T: Scalar>(x: T) -> T {
-    x.sigmoid()
+/// A buffer the step threads share (see the module note for why this is sound).
+#[derive(Clone, Copy)]
+struct Shared<T>(*mut T, usize);
+
+// SAFETY: threads only touch disjoint ranges between barriers (module note).
+unsafe impl<T: Send> Send for Shared<T> {}
+unsafe impl<T: Sync> Sync for Shared<T> {}
+
+impl<T> Shared<T> {
+    fn new(v: &mut [T]) -> Self {
+        Shared(v.as_mut_ptr(), v.len())
+    }
+    /// SAFETY: nobody writes `start..start + len` while the slice lives.
+    unsafe fn get(&self, start: usize, len: usize) -> &[T] {
+        assert!(start + len <= self.1);
+        std::slice::from_raw_parts(self.0.add(start), len)
+    }
+    /// SAFETY: nobody else reads or writes `start..start + len` while the slice lives.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get_mut(&self, start: usize, len: usize) -> &mut [T] {
+        assert!(start + len <= self.1);
+        std::slice::from_raw_parts_mut(self.0.add(start), len)
+    }
 }
 
-pub(super) fn step<T: Scalar>(s: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T>>) {
-    s.check_forward(t, f);
-    let (tt, b, h, gh) = (s.steps, s.batch, s.hidden, s.gh());
-    let cw = s.cell.cache_width();
-    let (xp, w, bias) = (f.xp.r(), f.w_hh.r(), f.b_hh.r());
+/// How each step is cut: every module's units in `blocks` blocks of at most `block` units,
+/// task `i` being block `i % blocks` of module `i / blocks`; run on up to `threads` threads.
+struct Plan {
+    threads: usize,
+    modules: usize,
+    blocks: usize,
+    block: usize,
+    hidden: usize,
+}
+
+impl Plan {
+    fn new(s: &RnnShape, steps: usize) -> Plan {
+        let threads = rayon::current_num_threads();
+        // Threads only pay on long unrolls of big steps: a step of B·G·H·H = 2.6M multiply-adds
+        // takes ~50 µs, starting the threads about as long, once per unroll.
+        let big = s.modules * s.batch * s.gh() * s.hidden >= 1 << 20 && steps >= 8;
+        let threads = if big { threads } else { 1 };
+        // about 4 tasks per thread so that shares even out, but no block under 64 units, where
+        // the GEMM gets slower
+        let blocks = (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1);
+        let blocks = if threads == 1 { 1 } else { blocks };
+        Plan { threads, modules: s.modules, blocks, block: s.hidden.div_ceil(blocks), hidden: s.hidden }
+    }
+    fn tasks(&self) -> usize {
+        self.modules * self.blocks
+    }
+    /// Module and units of task `i`.
+    fn task(&self, i: usize) -> (usize, Range<usize>) {
+        let blk = i % self.blocks;
+        (i / self.blocks, blk * self.block..((blk + 1) * self.block).min(self.hidden))
+    }
+}
+
+/// Runs `task(t, i, scratch)` for every task `i` of every step `t` in `steps`, step after step,
+/// on `plan.threads` threads (the caller is one; each has its own `scratch()`).
+///
+/// A step's tasks go to whichever thread claims them first, and only the caller waits for a
+/// step to finish: a helper thread that the OS has put aside (the machine is shared) delays
+/// the caller only while it holds a claimed task, never because it is late. Helpers spin
+/// between steps: a step is shorter than waking a sleeping thread.
+fn run_steps<S>(
+    plan: &Plan,
+    steps: impl Iterator<Item = usize>,
+    scratch: impl Fn() -> S + Sync,
+    task: impl Fn(usize, usize, &mut S) + Sync,
+) {
+    let n = plan.tasks();
+    if plan.threads == 1 {
+        let mut sc = scratch();
+        for t in steps {
+            for i in 0..n {
+                task(t, i, &mut sc);
+            }
+        }
+        return;
+    }
+    // `next` = step << 32 | next unclaimed task (no step yet: all ones); `done` counts the
+    // step's finished tasks
+    let next = AtomicU64::new(u64::MAX);
+    let done = AtomicUsize::new(0);
+    let (finished, failed) = (AtomicBool::new(false), AtomicBool::new(false));
+    // claims and runs tasks of the current step until none is left
+    let work = |sc: &mut S| loop {
+        let c = next.fetch_add(1, Ordering::AcqRel);
+        let (t, i) = ((c >> 32) as usize, (c & 0xffff_ffff) as usize);
+        if i >= n {
+            return;
+        }
+        task(t, i, sc);
+        done.fetch_add(1, Ordering::Release);
+    };
+    std::thread::scope(|sc| {
+        for _ in 1..plan.threads {
+            sc.spawn(|| {
+                let _guard = SetOnPanic(&failed);
+                let mut s = scratch();
+                let mut seen = u64::MAX; // in the high bits, the step last found exhausted
+                let mut idle = 0u32;
+                while !finished.load(Ordering::Acquire) && !failed.load(Ordering::Relaxed) {
+                    let c = next.load(Ordering::Acquire);
+                    if c >> 32 != seen >> 32 {
+                        seen = c;
+                        idle = 0;
+                        work(&mut s);
+                    } else if idle < 1000 {
+                        idle += 1;
+                        std::hint::spin_loop();
+                    } else {
+                        // no new step for a while: the caller is slow (busy machine) or alone;
+                        // being late costs nothing here, so leave the core to others
+                        std::thread::yield_now();
+                    }
+                }
+            });
+        }
+        let _guard = SetOnPanic(&failed);
+        let _finish = SetOnDrop(&finished);
+        let mut s = scratch();
+        for t in steps {
+            done.store(0, Ordering::Relaxed);
+            next.store((t as u64) << 32, Ordering::Release);
+            work(&mut s);
+            let mut spins = 0u32;
+            let waiting = std::time::Instant::now();
+            while done.load(Ordering::Acquire) < n {
+                assert!(!failed.load(Ordering::Relaxed), "rnn: a step thread panicked");
+                std::hint::spin_loop();
+                spins += 1;
+                // A task lasts tens of microseconds: a helper this late lost its core to another
+                // process. The caller then goes on alone (helpers stop at their next claim),
+                // so a busy machine costs one such wait per unroll, not one per step.
+                if spins % 256 == 0 && waiting.elapsed() > std::time::Duration::from_millis(1) {
+                    finished.store(true, Ordering::Release);
+                }
+            }
+        }
+    });
+}
+
+/// Sets its flag when dropped during a panic: no thread then waits for the one unwinding.
+struct SetOnPanic<'a>(&'a AtomicBool);
+
+impl Drop for SetOnPanic<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.store(true, Ordering::Relaxed);
+        }
+    }
+}
+
+/// Sets its flag when dropped (the helpers' signal to stop, also when the caller unwinds).
+struct SetOnDrop<'a>(&'a AtomicBool);
+
+impl Drop for SetOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
+    }
+}
+
+/// Defines `$name` with the arguments of `$body` (an `#[inline(always)]` fn), which calls a copy
+/// of `$body` compiled for AVX-512 or AVX2+FMA when the CPU has them: the activations' exp
+/// polynomial then runs 16 or 8 lanes wide (the portable x86-64 build has SSE2 only). Results
+/// are the same on every path, since Rust never fuses `a·b + c` by itself.
+macro_rules! multiversion {
+    (fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
+        fn $name<T: Scalar>($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                fn avx512<T: Scalar>($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2<T: Scalar>($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features `avx512` was compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                    // SAFETY: as above
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+/// Everything the forward steps read and write (slices of whole tensor views, so indices are
+/// relative to the views).
+struct Fwd<'a, T> {
+    s: &'a RnnShape,
+    xp: &'a [T],
+    bias: &'a [T],
+    /// `[M, H, G·H]`
+    wt: &'a [T],
+    hs: Shared<T>,
+    cs: Option<Shared<T>>,
+    cache: Option<Shared<T>>,
+}
+
+/// Forward steps `steps` (in order): `a = xp[t] + b_hh + hs[t]·W_hhᵀ`, the gates, `hs[t+1]`
+/// (LSTM `cs[t+1]`), and the activations into `cache[t]` if there is one.
+pub(super) fn forward<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, steps: Range<usize>, f: &RnnForward<CpuTensor<T>>) {
+    if steps.is_empty() {
+        return;
+    }
+    s.check_forward(steps.end - 1, f);
+    let (m, h, gh) = (s.modules, s.hidden, s.gh());
+    let wt = be.transposed(f.w_hh, m, gh, h);
+    let (xp, bias) = (f.xp.r(), f.b_hh.r());
     let mut hs = f.hs.w();
     let mut cs = f.cs.map(|c| c.w());
     let mut cache = f.cache.map(|c| c.w());
-    let mut a = vec![T::ZERO; b * gh];
-    for md in 0..s.modules {
-        // a = xp[t] + b_hh + hs[t] · W_hhᵀ
-        let xo = f.xp.offset + ((md * tt + t) * b) * gh;
-        let bo = f.b_hh.offset + md * gh;
-        for r in 0..b {
-            for c in 0..gh {
-                a[r * gh + c] = xp[xo + r * gh + c] + bias[bo + c];
-            }
-        }
-        let h_prev = f.hs.offset + ((md * (tt + 1) + t) * b) * h;
-        let wo = f.w_hh.offset + md * gh * h;
-        // SAFETY: ranges checked by check_forward; `a` is a separate allocation.
+    let ctx = Fwd {
+        s,
+        xp: &xp[f.xp.range()],
+        bias: &bias[f.b_hh.range()],
+        wt: &wt,
+        hs: Shared::new(&mut hs[f.hs.range()]),
+        cs: cs.as_mut().map(|c| Shared::new(&mut c[f.cs.unwrap().range()])),
+        cache: cache.as_mut().map(|c| Shared::new(&mut c[f.cache.unwrap().range()])),
+    };
+    let plan = Plan::new(s, steps.len());
+    // per row the G products, then the cache's extra block (GRU)
+    let width = s.batch * s.cell.gates().max(s.cell.cache_width()) * plan.block;
+    run_steps(
+        &plan,
+        steps,
+        || vec![T::ZERO; width],
+        |t, i, scratch| {
+            let (md, units) = plan.task(i);
+            forward_task(&ctx, t, md, units, scratch)
+        },
+    );
+}
+
+multiversion!(fn forward_task(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) => forward_task_body);
+
+/// Units `units` of module `md` at step `t`.
+#[inline(always)]
+fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) {
+    let s = ctx.s;
+    let (tt, b, h, gh, g, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.gates(), s.cell.cache_width());
+    let (j0, n) = (units.start, units.len());
+    let wd = g.max(cw);
+    let a = &mut scratch[..b * wd * n];
+    let state = |md: usize, t: usize| (md * (tt + 1) + t) * b * h; // row 0 of hs[t], cs[t]
+                                                                   // SAFETY (every `get`, `get_mut` below): this task alone writes units j0..j1 of module md
+                                                                   // at step t+1; step t is only read.
+    let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
+    for k in 0..g {
+        // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
         unsafe {
             T::gemm_raw(
                 b,
                 h,
-                gh,
+                n,
                 T::ONE,
-                hs[h_prev..].as_ptr(),
+                h_prev.as_ptr(),
                 h as isize,
                 1,
-                w[wo..].as_ptr(),
-                1,
-                h as isize,
-                T::ONE,
-                a.as_mut_ptr(),
+                ctx.wt[md * h * gh + k * h + j0..].as_ptr(),
                 gh as isize,
+                1,
+                T::ZERO,
+                a[k * n..].as_mut_ptr(),
+                (wd * n) as isize,
                 1,
             );
         }
-        let h_next = h_prev + b * h;
-        // Gate math in whole-slice passes so the compiler vectorises the activations.
-        for r in 0..b {
-            let ar = &mut a[r * gh..(r + 1) * gh];
-            let ci = f.cache.map(|c| c.offset).unwrap_or(0) + ((md * tt + t) * b + r) * cw * h;
-            let hp = h_prev + r * h;
-            let hn_out = h_next + r * h;
-            match s.cell {
-                Cell::Lstm => {
-                    for v in ar[..2 * h].iter_mut() {
-                        *v = sig(*v);
-                    }
-                    for v in ar[3 * h..].iter_mut() {
-                        *v = sig(*v);
-                    }
-                    for v in ar[2 * h..3 * h].iter_mut() {
-                        *v = v.act_tanh();
-                    }
-                    let cs = cs.as_mut().unwrap();
-                    let cp = f.cs.unwrap().offset + ((md * (tt + 1) + t) * b + r) * h;
-                    let (lo, hi) = cs.split_at_mut(cp + b * h);
-                    let (c_prev, c_next) = (&lo[cp..cp + h], &mut hi[..h]);
-                    let (gi, rest) = ar.split_at(h);
-                    let (gf, rest) = rest.split_at(h);
-                    let (gg, go) = rest.split_at(h);
-                    let hrow = &mut hs[hn_out..hn_out + h];
-                    for jj in 0..h {
-                        let c = gf[jj] * c_prev[jj] + gi[jj] * gg[jj];
-                        c_next[jj] = c;
-                        hrow[jj] = go[jj] * c.act_tanh();
-                    }
-                    if let Some(cache) = cache.as_mut() {
-                        for (g, src) in [gi, gf, gg, go].iter().enumerate() {
-                            cache[ci + g * h..ci + (g + 1) * h].copy_from_slice(src);
-                        }
-                    }
-                }
-                Cell::Gru => {
-                    let xo = xo + r * gh;
-                    for v in ar[..2 * h].iter_mut() {
-                        *v = sig(*v);
-                    }
-                    // recurrent part of n: W_hn·h + b_hn, then n = tanh(x_n + r ⊙ that)
-                    for jj in 0..h {
-                        let hn = ar[2 * h + jj] - xp[xo + 2 * h + jj];
-                        ar[2 * h + jj] = hn;
-                    }
-                    let mut n = vec![T::ZERO; h];
-                    for jj in 0..h {
-                        n[jj] = (xp[xo + 2 * h + jj] + ar[jj] * ar[2 * h + jj]).act_tanh();
-                    }
-                    for jj in 0..h {
-                        let z = ar[h + jj];
-                        let v = (T::ONE - z) * n[jj] + z * hs[hp + jj];
-                        hs[hn_out + jj] = v;
-                    }
-                    if let Some(cache) = cache.as_mut() {
-                        cache[ci..ci + 2 * h].copy_from_slice(&ar[..2 * h]);
-                        cache[ci + 2 * h..ci + 3 * h].copy_from_slice(&n);
-                        cache[ci + 3 * h..ci + 4 * h].copy_from_slice(&ar[2 * h..3 * h]);
-                    }
-                }
-                Cell::Vrnn => {
-                    for jj in 0..h {
-                        hs[hn_out + jj] = ar[jj].act_tanh();
-                    }
-                }
+    }
+    let bias = |k: usize| &ctx.bias[md * gh + k * h + j0..][..n];
+    for r in 0..b {
+        let xo = ((md * tt + t) * b + r) * gh + j0;
+        let x = |k: usize| &ctx.xp[xo + k * h..][..n];
+        let ar = &mut a[r * wd * n..(r + 1) * wd * n];
+        let hn = unsafe { ctx.hs.get_mut(state(md, t + 1) + r * h + j0, n) };
+        match s.cell {
+            Cell::Lstm => {
+                let cs = ctx.cs.unwrap();
+                let c_prev = unsafe { cs.get(state(md, t) + r * h + j0, n) };
+                let c_next = unsafe { cs.get_mut(state(md, t + 1) + r * h + j0, n) };
+                let (ai, rest) = ar.split_at_mut(n);
+                let (af, rest) = rest.split_at_mut(n);
+                let (ag, ao) = rest.split_at_mut(n);
+                let (x, bias) = ([x(0), x(1), x(2), x(3)], [bias(0), bias(1), bias(2), bias(3)]);
+                lstm_units(ai, af, ag, ao, x, bias, c_prev, c_next, hn);
+            }
+            Cell::Gru => {
+                let hp = &h_prev[r * h + j0..][..n];
+                let (ar_, rest) = ar.split_at_mut(n);
+                let (az, rest) = rest.split_at_mut(n);
+                let (an, a_rec) = rest.split_at_mut(n);
+                let (x, bias) = ([x(0), x(1), x(2)], [bias(0), bias(1), bias(2)]);
+                gru_units(ar_, az, an, a_rec, x, bias, hp, hn);
+            }
+            Cell::Vrnn => vrnn_units(ar, x(0), bias(0), hn),
+        }
+        if let Some(cache) = ctx.cache {
+            let co = ((md * tt + t) * b + r) * cw * h + j0;
+            for k in 0..cw {
+                unsafe { cache.get_mut(co + k * h, n) }.copy_from_slice(&ar[k * n..(k + 1) * n]);
             }
         }
     }
 }
 
-pub(super) fn step_backward<T: Scalar>(s: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
-    s.check_backward(t, g);
-    let (tt, b, h, gh) = (s.steps, s.batch, s.hidden, s.gh());
-    let cw = s.cell.cache_width();
+// The gate loops take their slices as separate arguments: `&mut` arguments tell the compiler
+// that nothing overlaps, which it needs to vectorise loops over this many pointers (also once
+// inlined).
+
+/// LSTM units: the products `a*` (turned into the activations i, f, g, o), input projections
+/// `x` and biases `bias` of the four gates, `c_prev` → `c`, output `h`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lstm_units<T: Scalar>(
+    ai: &mut [T],
+    af: &mut [T],
+    ag: &mut [T],
+    ao: &mut [T],
+    x: [&[T]; 4],
+    bias: [&[T]; 4],
+    c_prev: &[T],
+    c: &mut [T],
+    h: &mut [T],
+) {
+    let n = h.len();
+    let (ai, af, ag, ao, c_prev, c) =
+        (&mut ai[..n], &mut af[..n], &mut ag[..n], &mut ao[..n], &c_prev[..n], &mut c[..n]);
+    let [xi, xf, xg, xo] = x.map(|v| &v[..n]);
+    let [bi, bf, bg, bo] = bias.map(|v| &v[..n]);
+    for j in 0..n {
+        let i = (xi[j] + bi[j] + ai[j]).sigmoid();
+        let f = (xf[j] + bf[j] + af[j]).sigmoid();
+        let g = (xg[j] + bg[j] + ag[j]).act_tanh();
+        let o = (xo[j] + bo[j] + ao[j]).sigmoid();
+        let cj = f * c_prev[j] + i * g;
+        c[j] = cj;
+        h[j] = o * cj.act_tanh();
+        (ai[j], af[j], ag[j], ao[j]) = (i, f, g, o);
+    }
+}
+
+/// GRU units: the products `a*` become r, z, n and `a_rec` the recurrent part of n,
+/// `W_hn·h + b_hn` (PyTorch puts b_hn inside the reset product); `h_prev` → `h`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn gru_units<T: Scalar>(
+    ar: &mut [T],
+    az: &mut [T],
+    an: &mut [T],
+    a_rec: &mut [T],
+    x: [&[T]; 3],
+    bias: [&[T]; 3],
+    h_prev: &[T],
+    h: &mut [T],
+) {
+    let n = h.len();
+    let (ar, az, an, a_rec, h_prev) = (&mut ar[..n], &mut az[..n], &mut an[..n], &mut a_rec[..n], &h_prev[..n]);
+    let [xr, xz, xn] = x.map(|v| &v[..n]);
+    let [br, bz, bn] = bias.map(|v| &v[..n]);
+    for j in 0..n {
+        let r = (xr[j] + br[j] + ar[j]).sigmoid();
+        let z = (xz[j] + bz[j] + az[j]).sigmoid();
+        let rec = bn[j] + an[j];
+        let nn = (xn[j] + r * rec).act_tanh();
+        h[j] = (T::ONE - z) * nn + z * h_prev[j];
+        (ar[j], az[j], an[j], a_rec[j]) = (r, z, nn, rec);
+    }
+}
+
+#[inline(always)]
+fn vrnn_units<T: Scalar>(a: &[T], x: &[T], bias: &[T], h: &mut [T]) {
+    let n = h.len();
+    let (a, x, bias) = (&a[..n], &x[..n], &bias[..n]);
+    for j in 0..n {
+        h[j] = (x[j] + bias[j] + a[j]).act_tanh();
+    }
+}
+
+/// Everything the backward steps read and write (slices of whole tensor views).
+struct Bwd<'a, T> {
+    s: &'a RnnShape,
+    dh_out: &'a [T],
+    mask: Option<&'a [T]>,
+    w: &'a [T],
+    hs: &'a [T],
+    cs: Option<&'a [T]>,
+    cache: &'a [T],
+    dxp: Shared<T>,
+    da: Option<Shared<T>>,
+    carry: Shared<T>,
+}
+
+/// BPTT steps `steps`, last first: `dh = mask·dh_out[t] + da[t+1]·W_hh`, then the gate
+/// gradients into `dxp[t]` (GRU also `da[t]`) and the new `carry`.
+pub(super) fn backward<T: Scalar>(s: &RnnShape, steps: Range<usize>, g: &RnnBackward<CpuTensor<T>>) {
+    if steps.is_empty() {
+        return;
+    }
+    s.check_backward(steps.end - 1, g);
     let (dh_out, w, hs, cache) = (g.dh_out.r(), g.w_hh.r(), g.hs.r(), g.cache.r());
     let mask = g.mask.map(|m| m.r());
     let cs = g.cs.map(|c| c.r());
     let mut dxp = g.dxp.w();
     let mut da = g.da.map(|d| d.w());
     let mut carry = g.carry.w();
-    let mut dh = vec![T::ZERO; b * h];
-    for md in 0..s.modules {
-        // dh = mask · dh_out[t] + da[t+1] · W_hh
-        let uo = g.dh_out.offset + ((md * tt + t) * b) * h;
-        for r in 0..b {
-            let mr = mask.as_ref().map(|m| m[g.mask.unwrap().offset + t * b + r]).unwrap_or(T::ONE);
-            for j in 0..h {
-                dh[r * h + j] = mr * dh_out[uo + r * h + j];
-            }
+    let ctx = Bwd {
+        s,
+        dh_out: &dh_out[g.dh_out.range()],
+        mask: mask.as_ref().map(|v| &v[g.mask.unwrap().range()]),
+        w: &w[g.w_hh.range()],
+        hs: &hs[g.hs.range()],
+        cs: cs.as_ref().map(|v| &v[g.cs.unwrap().range()]),
+        cache: &cache[g.cache.range()],
+        dxp: Shared::new(&mut dxp[g.dxp.range()]),
+        da: da.as_mut().map(|v| Shared::new(&mut v[g.da.unwrap().range()])),
+        carry: Shared::new(&mut carry[g.carry.range()]),
+    };
+    let plan = Plan::new(s, steps.len());
+    run_steps(
+        &plan,
+        steps.rev(),
+        || vec![T::ZERO; s.batch * plan.block],
+        |t, i, scratch| {
+            let (md, units) = plan.task(i);
+            backward_task(&ctx, t, md, units, scratch)
+        },
+    );
+}
+
+multiversion!(fn backward_task(ctx: &Bwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) => backward_task_body);
+
+/// Units `units` of module `md` at step `t`.
+#[inline(always)]
+fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) {
+    let s = ctx.s;
+    let (tt, b, h, gh, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.cache_width());
+    let (j0, n) = (units.start, units.len());
+    let dh = &mut scratch[..b * n];
+    // SAFETY (every `get`, `get_mut` below): this task alone writes units j0..j1 of module md
+    // at step t (dxp, da) and in carry; step t+1 is only read.
+    if t + 1 < tt {
+        let rec = ctx.da.unwrap_or(ctx.dxp);
+        let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
+        // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
+        unsafe {
+            T::gemm_raw(
+                b,
+                gh,
+                n,
+                T::ONE,
+                src.as_ptr(),
+                gh as isize,
+                1,
+                ctx.w[md * gh * h + j0..].as_ptr(),
+                h as isize,
+                1,
+                T::ZERO,
+                dh.as_mut_ptr(),
+                n as isize,
+                1,
+            );
         }
-        if t + 1 < tt {
-            let (src, so) = match (&da, g.da) {
-                (Some(d), Some(dt)) => (&**d, dt.offset),
-                _ => (&*dxp, g.dxp.offset),
-            };
-            let ao = so + ((md * tt + t + 1) * b) * gh;
-            let wo = g.w_hh.offset + md * gh * h;
-            // SAFETY: ranges checked by check_backward; `dh` is a separate allocation.
-            unsafe {
-                T::gemm_raw(
-                    b,
-                    gh,
-                    h,
-                    T::ONE,
-                    src[ao..].as_ptr(),
-                    gh as isize,
-                    1,
-                    w[wo..].as_ptr(),
-                    h as isize,
-                    1,
-                    T::ONE,
-                    dh.as_mut_ptr(),
-                    h as isize,
-                    1,
-                );
+    } else {
+        dh.fill(T::ZERO);
+    }
+    for r in 0..b {
+        let mr = ctx.mask.map(|mk| mk[t * b + r]).unwrap_or(T::ONE);
+        let dh_out = &ctx.dh_out[((md * tt + t) * b + r) * h + j0..][..n];
+        let dh = &dh[r * n..(r + 1) * n];
+        let ci = ((md * tt + t) * b + r) * cw * h + j0;
+        let gate = |k: usize| &ctx.cache[ci + k * h..][..n];
+        let xi = ((md * tt + t) * b + r) * gh + j0;
+        let dx = |k: usize| unsafe { ctx.dxp.get_mut(xi + k * h, n) };
+        let carry = unsafe { ctx.carry.get_mut((md * b + r) * h + j0, n) };
+        let so = ((md * (tt + 1) + t) * b + r) * h + j0; // hs[t], cs[t] (step t+1 is b·h further)
+        match s.cell {
+            Cell::Lstm => {
+                let cs = ctx.cs.unwrap();
+                let (c_prev, c) = (&cs[so..][..n], &cs[so + b * h..][..n]);
+                let gates = [gate(0), gate(1), gate(2), gate(3)];
+                lstm_grads(dh, mr, dh_out, gates, c_prev, c, carry, dx(0), dx(1), dx(2), dx(3));
             }
-        }
-        let hp0 = g.hs.offset + ((md * (tt + 1) + t) * b) * h; // hs[t] = h_prev
-        for r in 0..b {
-            for j in 0..h {
-                let ci = g.cache.offset + ((md * tt + t) * b + r) * cw * h + j;
-                let xi = g.dxp.offset + ((md * tt + t) * b + r) * gh + j;
-                let ki = g.carry.offset + (md * b + r) * h + j;
-                let d = dh[r * h + j];
-                match s.cell {
-                    Cell::Lstm => {
-                        let cs = cs.as_ref().unwrap();
-                        let co = g.cs.unwrap().offset + ((md * (tt + 1) + t) * b + r) * h + j;
-                        let (c_prev, c) = (cs[co], cs[co + b * h]);
-                        let (i, f, gg, o) = (cache[ci], cache[ci + h], cache[ci + 2 * h], cache[ci + 3 * h]);
-                        let tc = c.act_tanh();
-                        let dc = carry[ki] + d * o * (T::ONE - tc * tc);
-                        dxp[xi] = dc * gg * i * (T::ONE - i);
-                        dxp[xi + h] = dc * c_prev * f * (T::ONE - f);
-                        dxp[xi + 2 * h] = dc * i * (T::ONE - gg * gg);
-                        dxp[xi + 3 * h] = d * tc * o * (T::ONE - o);
-                        carry[ki] = dc * f;
-                    }
-                    Cell::Gru => {
-                        let d = d + carry[ki];
-                        let (rr, z, n, hn) = (cache[ci], cache[ci + h], cache[ci + 2 * h], cache[ci + 3 * h]);
-                        let hp = hs[hp0 + r * h + j];
-                        let dn = d * (T::ONE - z) * (T::ONE - n * n);
-                        let dz = d * (hp - n) * z * (T::ONE - z);
-                        let dr = dn * hn * rr * (T::ONE - rr);
-                        dxp[xi] = dr;
-                        dxp[xi + h] = dz;
-                        dxp[xi + 2 * h] = dn;
-                        let da = da.as_mut().unwrap();
-                        let ai = g.da.unwrap().offset + ((md * tt + t) * b + r) * gh + j;
-                        da[ai] = dr;
-                        da[ai + h] = dz;
-                        da[ai + 2 * h] = dn * rr;
-                        carry[ki] = d * z;
-                    }
-                    Cell::Vrnn => {
-                        let y = hs[hp0 + b * h + r * h + j];
-                        dxp[xi] = d * (T::ONE - y * y);
-                    }
+            Cell::Gru => {
+                let da = ctx.da.unwrap();
+                let da = |k: usize| unsafe { da.get_mut(xi + k * h, n) };
+                let gates = [gate(0), gate(1), gate(2), gate(3)];
+                let hp = &ctx.hs[so..][..n];
+                gru_grads(dh, mr, dh_out, gates, hp, carry, dx(0), dx(1), dx(2), da(0), da(1), da(2));
+            }
+            Cell::Vrnn => {
+                let y = &ctx.hs[so + b * h..][..n];
+                let dv = dx(0);
+                for j in 0..n {
+                    let d = dh[j] + mr * dh_out[j];
+                    dv[j] = d * (T::ONE - y[j] * y[j]);
                 }
             }
         }
+    }
+}
+
+/// LSTM gate gradients of one row: `dh + mask·dh_out` is the gradient of h, `gates` the cached
+/// i, f, g, o; `carry` holds dc of the step after and becomes this step's.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lstm_grads<T: Scalar>(
+    dh: &[T],
+    mask: T,
+    dh_out: &[T],
+    gates: [&[T]; 4],
+    c_prev: &[T],
+    c: &[T],
+    carry: &mut [T],
+    di: &mut [T],
+    df: &mut [T],
+    dg: &mut [T],
+    d_o: &mut [T],
+) {
+    let n = carry.len();
+    let (dh, dh_out, c_prev, c) = (&dh[..n], &dh_out[..n], &c_prev[..n], &c[..n]);
+    let [gi, gf, gg, go] = gates.map(|v| &v[..n]);
+    let (di, df, dg, d_o) = (&mut di[..n], &mut df[..n], &mut dg[..n], &mut d_o[..n]);
+    for j in 0..n {
+        let d = dh[j] + mask * dh_out[j];
+        let (i, f, g, o) = (gi[j], gf[j], gg[j], go[j]);
+        let tc = c[j].act_tanh();
+        let dc = carry[j] + d * o * (T::ONE - tc * tc);
+        di[j] = dc * g * i * (T::ONE - i);
+        df[j] = dc * c_prev[j] * f * (T::ONE - f);
+        dg[j] = dc * i * (T::ONE - g * g);
+        d_o[j] = d * tc * o * (T::ONE - o);
+        carry[j] = dc * f;
+    }
+}
+
+/// GRU gate gradients of one row (`gates`: cached r, z, n and the recurrent part of n):
+/// `dxp` gets the pre-activation gradients, `da` those of `h·W_hhᵀ + b_hh` (n: times r).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn gru_grads<T: Scalar>(
+    dh: &[T],
+    mask: T,
+    dh_out: &[T],
+    gates: [&[T]; 4],
+    h_prev: &[T],
+    carry: &mut [T],
+    dxr: &mut [T],
+    dxz: &mut [T],
+    dxn: &mut [T],
+    dar: &mut [T],
+    daz: &mut [T],
+    dan: &mut [T],
+) {
+    let n = carry.len();
+    let (dh, dh_out, h_prev) = (&dh[..n], &dh_out[..n], &h_prev[..n]);
+    let [gr, gz, gn, grec] = gates.map(|v| &v[..n]);
+    let (dxr, dxz, dxn) = (&mut dxr[..n], &mut dxz[..n], &mut dxn[..n]);
+    let (dar, daz, dan) = (&mut dar[..n], &mut daz[..n], &mut dan[..n]);
+    for j in 0..n {
+        let d = dh[j] + mask * dh_out[j] + carry[j];
+        let (r, z, nn, rec) = (gr[j], gz[j], gn[j], grec[j]);
+        let dn = d * (T::ONE - z) * (T::ONE - nn * nn);
+        let dz = d * (h_prev[j] - nn) * z * (T::ONE - z);
+        let dr = dn * rec * r * (T::ONE - r);
+        (dxr[j], dxz[j], dxn[j]) = (dr, dz, dn);
+        (dar[j], daz[j], dan[j]) = (dr, dz, dn * r);
+        carry[j] = d * z;
     }
 }
