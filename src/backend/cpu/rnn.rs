@@ -3,10 +3,11 @@
 //!
 //! Each step is cut into tasks of (module, block of hidden units): a task does the recurrent
 //! product of its units with the GEMM, then their gate math as plain loops over units, in the
-//! same order as the shader. With several threads, each owns a fixed share of the tasks for the
-//! whole unroll (its weights stay in its cache) and the threads meet at a barrier after every
-//! step. Tasks write disjoint units, and nothing a task writes in a step is read by another
-//! task before the barrier: that is what makes the shared buffers below sound.
+//! same order as the shader. With several threads, each has the same share of every step's
+//! tasks (its weights stay in its cache) and takes over the others' when they are late; a step
+//! starts when the previous one's tasks are all done. Tasks write disjoint units, and nothing a
+//! task writes is read by another task of the same step: that is what makes the shared buffers
+//! below sound.
 //!
 //! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh (`[H, G·H]`, cached by the
 //! backend until the weights are written): at B = 10 rows the GEMM is 3-4x faster with its
@@ -22,7 +23,7 @@ use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape};
 #[derive(Clone, Copy)]
 struct Shared<T>(*mut T, usize);
 
-// SAFETY: threads only touch disjoint ranges between barriers (module note).
+// SAFETY: the tasks of a step touch disjoint ranges (module note).
 unsafe impl<T: Send> Send for Shared<T> {}
 unsafe impl<T: Sync> Sync for Shared<T> {}
 
@@ -64,6 +65,7 @@ impl Plan {
         // the GEMM gets slower
         let blocks = (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1);
         let blocks = if threads == 1 { 1 } else { blocks };
+        let threads = threads.min(s.modules * blocks);
         Plan { threads, modules: s.modules, blocks, block: s.hidden.div_ceil(blocks), hidden: s.hidden }
     }
     fn tasks(&self) -> usize {
@@ -77,15 +79,17 @@ impl Plan {
 }
 
 /// Runs `task(t, i, scratch)` for every task `i` of every step `t` in `steps`, step after step,
-/// on `plan.threads` threads (the caller is one; each has its own `scratch()`).
+/// on `plan.threads` of rayon's threads (each with its own `scratch()`): one leads, the others
+/// help. All are pool threads, so that no idle pool thread competes with them for a core.
 ///
-/// A step's tasks go to whichever thread claims them first, and only the caller waits for a
-/// step to finish: a helper thread that the OS has put aside (the machine is shared) delays
-/// the caller only while it holds a claimed task, never because it is late. Helpers spin
-/// between steps: a step is shorter than waking a sleeping thread.
+/// Each thread has a share of every step's tasks, the same at every step so that its weights
+/// stay in its cache, and it takes the others' once its own are done: a helper that the OS has
+/// put aside (the machine is shared) delays the lead only while it holds a task, never because
+/// it is late. Only the lead waits for a step to finish; helpers spin in between, since a step
+/// is shorter than waking a sleeping thread.
 fn run_steps<S>(
     plan: &Plan,
-    steps: impl Iterator<Item = usize>,
+    steps: impl Iterator<Item = usize> + Send,
     scratch: impl Fn() -> S + Sync,
     task: impl Fn(usize, usize, &mut S) + Sync,
 ) {
@@ -99,39 +103,39 @@ fn run_steps<S>(
         }
         return;
     }
-    // `next` = step << 32 | next unclaimed task (no step yet: all ones); `done` counts the
-    // step's finished tasks
-    let next = AtomicU64::new(u64::MAX);
+    // `step` = k << 32 | t for the k-th step of the unroll (k = 0: none yet); task i is taken
+    // for step k by moving `claimed[i]` from k − 1 to k; `done` counts the step's finished tasks
+    let step = AtomicU64::new(0);
+    let claimed: Vec<AtomicU64> = (0..n).map(|_| AtomicU64::new(0)).collect();
     let done = AtomicUsize::new(0);
     let (finished, failed) = (AtomicBool::new(false), AtomicBool::new(false));
-    // claims and runs tasks of the current step until none is left
-    let work = |sc: &mut S| loop {
-        let c = next.fetch_add(1, Ordering::AcqRel);
-        let (t, i) = ((c >> 32) as usize, (c & 0xffff_ffff) as usize);
-        if i >= n {
-            return;
+    // thread w's tasks, then the others'
+    let work = |k: u64, t: usize, w: usize, sc: &mut S| {
+        let first = w * n / plan.threads;
+        for i in (first..n).chain(0..first) {
+            if claimed[i].compare_exchange(k - 1, k, Ordering::AcqRel, Ordering::Relaxed).is_ok() {
+                task(t, i, sc);
+                done.fetch_add(1, Ordering::Release);
+            }
         }
-        task(t, i, sc);
-        done.fetch_add(1, Ordering::Release);
     };
-    std::thread::scope(|sc| {
-        for _ in 1..plan.threads {
-            sc.spawn(|| {
-                let _guard = SetOnPanic(&failed);
+    rayon::scope(|sc| {
+        for w in 1..plan.threads {
+            let (work, scratch, step, finished, failed) = (&work, &scratch, &step, &finished, &failed);
+            sc.spawn(move |_| {
+                let _guard = SetOnPanic(failed);
                 let mut s = scratch();
-                let mut seen = u64::MAX; // in the high bits, the step last found exhausted
-                let mut idle = 0u32;
+                let (mut seen, mut idle) = (0, 0u32);
                 while !finished.load(Ordering::Acquire) && !failed.load(Ordering::Relaxed) {
-                    let c = next.load(Ordering::Acquire);
-                    if c >> 32 != seen >> 32 {
-                        seen = c;
-                        idle = 0;
-                        work(&mut s);
+                    let c = step.load(Ordering::Acquire);
+                    if c >> 32 != seen {
+                        (seen, idle) = (c >> 32, 0);
+                        work(seen, (c & 0xffff_ffff) as usize, w, &mut s);
                     } else if idle < 1000 {
                         idle += 1;
                         std::hint::spin_loop();
                     } else {
-                        // no new step for a while: the caller is slow (busy machine) or alone;
+                        // no new step for a while: the lead is slow (busy machine) or alone;
                         // being late costs nothing here, so leave the core to others
                         std::thread::yield_now();
                     }
@@ -141,10 +145,10 @@ fn run_steps<S>(
         let _guard = SetOnPanic(&failed);
         let _finish = SetOnDrop(&finished);
         let mut s = scratch();
-        for t in steps {
+        for (k, t) in (1..).zip(steps) {
             done.store(0, Ordering::Relaxed);
-            next.store((t as u64) << 32, Ordering::Release);
-            work(&mut s);
+            step.store(k << 32 | t as u64, Ordering::Release);
+            work(k, t, 0, &mut s);
             let mut spins = 0u32;
             let waiting = std::time::Instant::now();
             while done.load(Ordering::Acquire) < n {
@@ -152,8 +156,8 @@ fn run_steps<S>(
                 std::hint::spin_loop();
                 spins += 1;
                 // A task lasts tens of microseconds: a helper this late lost its core to another
-                // process. The caller then goes on alone (helpers stop at their next claim),
-                // so a busy machine costs one such wait per unroll, not one per step.
+                // process. The lead then goes on alone (helpers stop at their next look), so a
+                // busy machine costs one such wait per unroll, not one per step.
                 if spins % 256 == 0 && waiting.elapsed() > std::time::Duration::from_millis(1) {
                     finished.store(true, Ordering::Release);
                 }
@@ -173,7 +177,7 @@ impl Drop for SetOnPanic<'_> {
     }
 }
 
-/// Sets its flag when dropped (the helpers' signal to stop, also when the caller unwinds).
+/// Sets its flag when dropped (the helpers' signal to stop, also when the lead unwinds).
 struct SetOnDrop<'a>(&'a AtomicBool);
 
 impl Drop for SetOnDrop<'_> {
