@@ -10,6 +10,8 @@ mod rnn;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
+use rayon::prelude::*;
+
 use super::view::{Storage, View};
 use super::{
     copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, RnnBackward,
@@ -142,13 +144,36 @@ impl<T: Scalar> CpuBackend<T> {
     }
 }
 
-/// `y = act(y + bias)` on every row of `c`.
-#[inline(always)]
-fn epilogue<T: Scalar>(c: &mut [T], bias: &[T], act: impl Fn(T) -> T) {
-    for row in c.chunks_exact_mut(bias.len()) {
-        for (y, &b) in row.iter_mut().zip(bias) {
-            *y = act(*y + b);
+/// `y = act(y + bias)` on every row (`n` values) of `c`; big outputs on rayon's threads.
+fn epilogue<T: Scalar>(c: &mut [T], n: usize, bias: Option<&[T]>, act: Act) {
+    if bias.is_none() && act == Act::Identity {
+        return;
+    }
+    if c.len() >= 1 << 18 {
+        let rows = ((1 << 16) / n).max(1);
+        c.par_chunks_mut(rows * n).for_each(|c| epilogue_rows(c, n, bias, act));
+    } else {
+        epilogue_rows(c, n, bias, act);
+    }
+}
+
+/// The activation is chosen outside the loops, so that they vectorise.
+fn epilogue_rows<T: Scalar>(c: &mut [T], n: usize, bias: Option<&[T]>, act: Act) {
+    #[inline(always)]
+    fn add_bias<T: Scalar>(c: &mut [T], bias: &[T], act: impl Fn(T) -> T) {
+        for row in c.chunks_exact_mut(bias.len()) {
+            for (y, &b) in row.iter_mut().zip(bias) {
+                *y = act(*y + b);
+            }
         }
+    }
+    match (bias.map(|b| &b[..n]), act) {
+        (Some(b), Act::Identity) => add_bias(c, b, |y| y),
+        (Some(b), Act::Relu) => add_bias(c, b, T::relu),
+        (Some(b), Act::Tanh) => add_bias(c, b, T::act_tanh),
+        (None, Act::Identity) => {}
+        (None, Act::Relu) => c.iter_mut().for_each(|y| *y = y.relu()),
+        (None, Act::Tanh) => c.iter_mut().for_each(|y| *y = y.act_tanh()),
     }
 }
 
@@ -235,17 +260,9 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                     );
                 }
             }
-            // the activation chosen outside the loops, so they vectorise
             let bb = bias.map(|b| b.r());
             let brow = bias.zip(bb.as_ref()).map(|(b, bb)| &bb[b.offset + md * geo.bias_module_stride..][..n]);
-            match (brow, g.act) {
-                (Some(brow), Act::Identity) => epilogue(c, brow, |y| y),
-                (Some(brow), Act::Relu) => epilogue(c, brow, T::relu),
-                (Some(brow), Act::Tanh) => epilogue(c, brow, T::act_tanh),
-                (None, Act::Identity) => {}
-                (None, Act::Relu) => c.iter_mut().for_each(|y| *y = y.relu()),
-                (None, Act::Tanh) => c.iter_mut().for_each(|y| *y = y.act_tanh()),
-            }
+            epilogue(c, n, brow, g.act);
         }
     }
 
