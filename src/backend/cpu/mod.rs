@@ -340,10 +340,12 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let mut od = out.w();
         // Accumulated in f64 (masked means over B·T rows feed the losses).
         let denom = denom.to_f64();
-        for md in 0..m {
-            let mut acc = vec![0.0f64; c];
+        let xs = &xd[x.range()];
+        // columns c0.. of module md into `o`
+        let sum_cols = |md: usize, c0: usize, o: &mut [T]| {
+            let mut acc = vec![0.0f64; o.len()];
             for r in 0..n {
-                let row = &xd[x.offset + (md * n + r) * c..][..c];
+                let row = &xs[(md * n + r) * c + c0..][..o.len()];
                 match &maskv {
                     Some(mv) => {
                         let w = mv[r].to_f64();
@@ -352,11 +354,21 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                     None => acc.iter_mut().zip(row).for_each(|(s, &v)| *s += v.to_f64()),
                 }
             }
-            let o = &mut od[out.offset + md * c..][..c];
             for (oo, s) in o.iter_mut().zip(acc) {
                 let v = T::from_f64(s / denom);
                 *oo = if accumulate { *oo + v } else { v };
             }
+        };
+        let outs = &mut od[out.range()];
+        if m * n * c >= 1 << 18 {
+            // big (bias gradients over all steps): column blocks on rayon's threads, each
+            // summing its columns in the same order as one thread would
+            const COLS: usize = 128;
+            outs.par_chunks_mut(c)
+                .enumerate()
+                .for_each(|(md, o)| o.par_chunks_mut(COLS).enumerate().for_each(|(k, o)| sum_cols(md, k * COLS, o)));
+        } else {
+            outs.chunks_mut(c.max(1)).enumerate().for_each(|(md, o)| sum_cols(md, 0, o));
         }
     }
 
