@@ -3,7 +3,8 @@
 //! Generic over the element type: `CpuBackend<f32>` trains, `CpuBackend<f64>` is the reference
 //! that tests compare the GPU against and that finite-difference gradient checks run on.
 //! Loops are plain; matrix products go to the `gemm` crate (AVX-512 kernels, per-call
-//! threading; chosen over `matrixmultiply` by measurement, see BENCHMARKS.md).
+//! threading; chosen over `matrixmultiply` by measurement, see BENCHMARKS.md). Recurrent
+//! unrolls cut each step into tasks for rayon's threads (`rnn.rs`).
 
 mod rnn;
 
@@ -498,7 +499,8 @@ impl<T: Scalar> Backend for CpuBackend<T> {
 }
 
 /// Threads the `gemm` crate may use for large products (rayon's pool: `RAYON_NUM_THREADS`, else
-/// the core count); products with fewer than 64 rows run on one thread.
+/// the core count); products with fewer than 64 rows run on one thread. Recurrent unrolls of big
+/// steps use the same pool.
 pub fn gemm_threads() -> usize {
     std::env::var("RAYON_NUM_THREADS")
         .ok()

@@ -158,7 +158,7 @@ fn run_steps<S>(
                 // A task lasts tens of microseconds: a helper this late lost its core to another
                 // process. The lead then goes on alone (helpers stop at their next look), so a
                 // busy machine costs one such wait per unroll, not one per step.
-                if spins % 256 == 0 && waiting.elapsed() > std::time::Duration::from_millis(1) {
+                if spins.is_multiple_of(256) && waiting.elapsed() > std::time::Duration::from_millis(1) {
                     finished.store(true, Ordering::Release);
                 }
             }
@@ -276,9 +276,10 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
     let (j0, n) = (units.start, units.len());
     let wd = g.max(cw);
     let a = &mut scratch[..b * wd * n];
-    let state = |md: usize, t: usize| (md * (tt + 1) + t) * b * h; // row 0 of hs[t], cs[t]
-                                                                   // SAFETY (every `get`, `get_mut` below): this task alone writes units j0..j1 of module md
-                                                                   // at step t+1; step t is only read.
+    // row 0 of hs[t] and cs[t]
+    let state = |md: usize, t: usize| (md * (tt + 1) + t) * b * h;
+    // SAFETY (every `get`, `get_mut` below): this task alone writes `units` of module md at
+    // step t+1; step t is only read.
     let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
     for k in 0..g {
         // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
@@ -470,8 +471,8 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: R
     let (tt, b, h, gh, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.cache_width());
     let (j0, n) = (units.start, units.len());
     let dh = &mut scratch[..b * n];
-    // SAFETY (every `get`, `get_mut` below): this task alone writes units j0..j1 of module md
-    // at step t (dxp, da) and in carry; step t+1 is only read.
+    // SAFETY (every `get`, `get_mut` below): this task alone writes `units` of module md at
+    // step t (dxp, da) and in carry; step t+1 is only read.
     if t + 1 < tt {
         let rec = ctx.da.unwrap_or(ctx.dxp);
         let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
