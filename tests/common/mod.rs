@@ -66,8 +66,10 @@ impl Rng {
     pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
         lo + (hi - lo) * ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
     }
+    /// Uniform in [-1, 1), rounded to f32 so the f64 reference and the f32 backends compute
+    /// on identical inputs (otherwise input rounding alone fails cancelling cases like a + b ≈ 0).
     pub fn vec(&mut self, n: usize) -> Vec<f64> {
-        (0..n).map(|_| self.uniform(-1.0, 1.0)).collect()
+        (0..n).map(|_| self.uniform(-1.0, 1.0) as f32 as f64).collect()
     }
     pub fn below(&mut self, n: usize) -> usize {
         (self.next_u64() % n as u64) as usize
