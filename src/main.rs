@@ -157,6 +157,13 @@ enum BenchWhat {
         #[arg(long)]
         no_cpu: bool,
     },
+    /// Acting: one action of the paper's RSAC and SAC actors and one refresh of the acting copy,
+    /// training on each backend, with the actor there or on the CPU (what `acting_device = auto`
+    /// is based on).
+    Act {
+        #[arg(long, default_value_t = 5)]
+        samples: usize,
+    },
     /// Single-thread environment steps per second, every environment (random actions).
     Envs {
         /// Seconds of stepping per environment and repeat.
@@ -330,6 +337,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             BenchWhat::Update { samples, algos, software, no_cpu } => {
                 print!("{}", bench::update::table(&bench::update::run(samples.max(1), &algos, software, !no_cpu)?));
             }
+            BenchWhat::Act { samples } => print!("{}", bench::act::table(&bench::act::run(samples.max(1))?)),
             BenchWhat::Envs { seconds } => print!("{}", rocp_envs::bench_table(&rocp_envs::bench_envs(seconds))),
             BenchWhat::Kernels { samples, all_kernels } => {
                 let rows = bench::kernels::run(samples.max(1), all_kernels)?;

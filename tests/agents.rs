@@ -295,3 +295,131 @@ fn wgpu_first_updates_match_cpu() {
         }
     }
 }
+
+#[test]
+fn sac_actor_gradient_goes_through_the_smaller_critic() {
+    // With log σ pinned far below its clamp (σ = e^-20), a = tanh(μ), and the actor loss
+    // Σ w (α log π(a) − min_k Q_k(s, a)) is a function of the actor's last layer alone that we
+    // can evaluate here: its finite differences must equal the actor's gradient after one
+    // update (the critic heads it uses are the updated ones; α = 1 before its first step).
+    let be = Be::new();
+    let mut rng = Rng::fresh("sac min critic");
+    let (od, ad, b) = (3, 2, 24);
+    let mut agent = Agent::new(&be, small("sac"), od, ad, 1, b, rng.next_u64());
+    let actor = agent.params().into_iter().find(|(r, _)| *r == "actor").unwrap().1;
+    let (last_w, last_b) = ("4.weight", "4.bias");
+    let (_, wv) = &actor.to_host(&be)[last_w];
+    let hidden = wv.len() / (2 * ad);
+    let mut w_pinned = wv.clone();
+    w_pinned[ad * hidden..].iter_mut().for_each(|x| *x = 0.0);
+    actor.set_module(&be, last_w, 0, &w_pinned).unwrap();
+    let (_, bv) = &actor.to_host(&be)[last_b];
+    let b_pinned: Vec<f64> = (0..2 * ad).map(|j| if j < ad { bv[j] } else { -30.0 }).collect();
+    actor.set_module(&be, last_b, 0, &b_pinned).unwrap();
+    let actor_w = weights(&be, &agent, "actor");
+    let batch = transitions(&mut rng, b, od, ad);
+    // shift Q2 so that each critic is the smaller one on about half the rows
+    let critic0 = weights(&be, &agent, "critic");
+    let mut gaps: Vec<f64> = (0..b)
+        .map(|i| {
+            let s = row(&batch.obs, i, od);
+            let a: Vec<f64> = mlp(&actor_w, 0, &s, false)[..ad].iter().map(|u| u.tanh()).collect();
+            let x = [s, a].concat();
+            mlp(&critic0, 1, &x, false)[0] - mlp(&critic0, 0, &x, false)[0]
+        })
+        .collect();
+    gaps.sort_by(f64::total_cmp);
+    let critic_ps = agent.params().into_iter().find(|(r, _)| *r == "critic").unwrap().1;
+    critic_ps.set_module(&be, last_b, 1, &[critic0[last_b].1[1] - gaps[b / 2]]).unwrap();
+    agent.update(&be, &batch).unwrap();
+    let critic = weights(&be, &agent, "critic");
+    let grads = agent.params().into_iter().find(|(r, _)| *r == "actor").unwrap().1.grads_to_host(&be);
+
+    let mut picks = [0usize; 2];
+    let loss = |w: &Weights, picks: &mut [usize; 2]| -> f64 {
+        (0..b)
+            .map(|i| {
+                let s = row(&batch.obs, i, od);
+                let out = mlp(w, 0, &s, false);
+                let a: Vec<f64> = out[..ad].iter().map(|u| u.tanh()).collect();
+                // the u-dependent part of log π(a) (see `squash`): −2(log 2 − u − softplus(−2u))
+                let logp: f64 = out[..ad]
+                    .iter()
+                    .map(|&u| {
+                        -2.0 * (std::f64::consts::LN_2
+                            - u
+                            - ((-2.0 * u).max(0.0) + (1.0 + (-(2.0 * u).abs()).exp()).ln()))
+                    })
+                    .sum();
+                let q: Vec<f64> = (0..2).map(|k| mlp(&critic, k, &[s.clone(), a.clone()].concat(), false)[0]).collect();
+                picks[(q[1] < q[0]) as usize] += 1;
+                (logp - q[0].min(q[1])) / b as f64
+            })
+            .sum()
+    };
+    loss(&actor_w, &mut picks);
+    assert!(picks[0] > 0 && picks[1] > 0, "both critics should be the smaller one for some rows: {picks:?}");
+    for name in [last_w, last_b] {
+        let n = actor_w[name].1.len();
+        let mut fd = vec![0.0; n];
+        for (j, g) in fd.iter_mut().enumerate() {
+            let at = |d: f64| {
+                let mut w = actor_w.clone();
+                w.get_mut(name).unwrap().1[j] += d;
+                loss(&w, &mut [0; 2])
+            };
+            *g = (at(1e-6) - at(-1e-6)) / 2e-6;
+        }
+        // the log σ rows get no gradient (clamped); compare the μ rows
+        let mu_rows = if name == last_w { ad * hidden } else { ad };
+        assert_close(&format!("actor {name} gradient"), &grads[name][..mu_rows], &fd[..mu_rows], 1e-6);
+    }
+}
+
+#[test]
+fn acting_on_the_cpu_matches_acting_on_the_gpu() {
+    use rocp_gpu::algo::{Acting, ActingDevice};
+    let gpu = test_gpu();
+    let mut rng = Rng::fresh("acting device");
+    let (od, ad, t) = (3, 1, 6);
+    for id in ["rsac", "rsac-share", "td3"] {
+        let mut cfg = small(id);
+        cfg.prev_action = id == "rsac";
+        let mut agent = Agent::new(&gpu, cfg, od, ad, t, 2, rng.next_u64());
+        let mut on_gpu = Acting::new(&gpu, &agent, ActingDevice::Train);
+        let mut on_cpu = Acting::new(&gpu, &agent, ActingDevice::Auto);
+        assert!(matches!(on_gpu, Acting::Train(_)) && matches!(on_cpu, Acting::Host(..)), "auto acts on the CPU");
+        let batch = episodes(&mut rng, t, 4, od, ad, 0.0);
+        for round in 0..2 {
+            for step in 0..8 {
+                let obs = rng.vec(od);
+                let a = on_gpu.act(&gpu, &mut agent, &obs, true);
+                let b = on_cpu.act(&gpu, &mut agent, &obs, true);
+                assert_close(&format!("{id} round {round} step {step} action"), &b, &a, 1e-5);
+            }
+            assert_close(
+                &format!("{id} memory"),
+                &on_cpu.memory(&gpu).concat_h(),
+                &on_gpu.memory(&gpu).concat_h(),
+                1e-5,
+            );
+            // new weights reach both copies at the refresh (an episode end)
+            agent.update(&gpu, &batch).unwrap();
+            on_gpu.refresh(&gpu, &agent);
+            on_cpu.refresh(&gpu, &agent);
+        }
+    }
+    let cpu = CpuBackend::<f32>::new();
+    let agent = Agent::new(&cpu, small("rsac"), od, ad, t, 2, 1);
+    assert!(matches!(Acting::new(&cpu, &agent, ActingDevice::Auto), Acting::Train(_)), "CPU training acts in place");
+}
+
+trait ConcatH {
+    fn concat_h(&self) -> Vec<f64>;
+}
+
+impl ConcatH for Vec<(Vec<f64>, Vec<f64>)> {
+    fn concat_h(&self) -> Vec<f64> {
+        self.iter().flat_map(|(h, c)| h.iter().chain(c).cloned()).collect()
+    }
+}

@@ -141,24 +141,28 @@ fn every_agent_and_cell_runs_end_to_end() {
 #[test]
 fn short_rsac_run_on_the_software_adapter() {
     let gpu = common::test_gpu();
-    let c = cfg(
-        "rsac",
-        "pendulum-p",
-        &[
-            "steps=260",
-            "warmup_steps=200",
-            "eval_every=130",
-            "eval_episodes=1",
-            "mlp_hidden=[16,16]",
-            "rnn_hidden=8",
-            "rnn_layers=1",
-            "batch_size=2",
-        ],
-    );
-    let out = train(&gpu, &c, None, false).unwrap();
-    let last = out.records.last().unwrap();
-    assert_eq!((last.step, last.updates), (260, 60));
-    assert!(last.qf1_loss.unwrap().is_finite() && last.alpha.unwrap() > 0.0);
+    // acting on the CPU (auto's choice when training on a GPU) and on the adapter itself
+    for acting in ["auto", "train"] {
+        let c = cfg(
+            "rsac",
+            "pendulum-p",
+            &[
+                "steps=260",
+                "warmup_steps=200",
+                "eval_every=130",
+                "eval_episodes=1",
+                "mlp_hidden=[16,16]",
+                "rnn_hidden=8",
+                "rnn_layers=1",
+                "batch_size=2",
+                &format!("acting_device=\"{acting}\""),
+            ],
+        );
+        let out = train(&gpu, &c, None, false).unwrap();
+        let last = out.records.last().unwrap();
+        assert_eq!((last.step, last.updates), (260, 60), "acting {acting}");
+        assert!(last.qf1_loss.unwrap().is_finite() && last.alpha.unwrap() > 0.0, "acting {acting}");
+    }
 }
 
 #[test]

@@ -589,16 +589,32 @@ impl<B: Backend> Agent<B> {
 
     /// A frozen copy of the current acting networks (actor and its summarizer).
     pub fn policy(&self, be: &B) -> Policy<B> {
-        let enc = self.actor_enc.as_ref().or(self.shared.as_ref()).map(|e| {
-            let work = e.rnn.work(be, 1, 1);
-            let state = e.rnn.zero_state(be, 1);
-            (e.ps.clone_values(be), work, state)
-        });
+        let mut p = self.empty_policy(be);
+        self.refresh(be, &mut p);
+        p
+    }
+
+    /// The same acting networks on another backend `pb` (acting on the CPU while training on a
+    /// GPU: one action is a few small products, cheaper on the host than a GPU round trip).
+    pub fn policy_on<P: Backend>(&self, be: &B, pb: &P) -> Policy<P> {
+        let mut p = self.empty_policy(pb);
+        self.refresh_on(be, pb, &mut p);
+        p
+    }
+
+    fn acting_enc(&self) -> Option<&Enc<B>> {
+        self.actor_enc.as_ref().or(self.shared.as_ref())
+    }
+
+    /// Zeroed acting networks of the right layout on `pb`.
+    fn empty_policy<P: Backend>(&self, pb: &P) -> Policy<P> {
+        let shell = |ps: &Params<B>| Params::<P>::zeros_like(pb, &ps.entries, ps.len());
+        let enc = self.acting_enc().map(|e| (shell(&e.ps), e.rnn.work(pb, 1, 1), e.rnn.zero_state(pb, 1)));
         Policy {
             enc,
-            head: self.actor.ps.clone_values(be),
-            work: self.actor.mlp.work(be, 1),
-            x: be.zeros(&[1, 1, 1, self.in_dim]),
+            head: shell(&self.actor.ps),
+            work: self.actor.mlp.work(pb, 1),
+            x: pb.zeros(&[1, 1, 1, self.in_dim]),
             prev_action: vec![0.0; self.act_dim],
         }
     }
@@ -606,18 +622,31 @@ impl<B: Backend> Agent<B> {
     /// Copy the current weights into `p` (the reference refreshes the acting copy at episode
     /// ends) and reset its recurrent state.
     pub fn refresh(&self, be: &B, p: &mut Policy<B>) {
-        if let (Some((ps, _, _)), Some(e)) = (&mut p.enc, self.actor_enc.as_ref().or(self.shared.as_ref())) {
+        if let (Some((ps, _, _)), Some(e)) = (&mut p.enc, self.acting_enc()) {
             be.copy(&e.ps.values, &ps.values);
         }
         be.copy(&self.actor.ps.values, &p.head.values);
         self.reset(be, p);
     }
 
+    /// [`Agent::refresh`] for a policy on another backend: the weights go through the host.
+    pub fn refresh_on<P: Backend>(&self, be: &B, pb: &P, p: &mut Policy<P>) {
+        let move_to = |src: &Params<B>, dst: &Params<P>| {
+            let v: Vec<P::Elem> = be.read(&src.values).into_iter().map(|x| P::Elem::from_f64(x.to_f64())).collect();
+            pb.write(&dst.values, &v);
+        };
+        if let (Some((ps, _, _)), Some(e)) = (&p.enc, self.acting_enc()) {
+            move_to(&e.ps, ps);
+        }
+        move_to(&self.actor.ps, &p.head);
+        self.reset(pb, p);
+    }
+
     /// Zero the policy's recurrent state and previous action (episode start).
-    pub fn reset(&self, be: &B, p: &mut Policy<B>) {
+    pub fn reset<P: Backend>(&self, pb: &P, p: &mut Policy<P>) {
         if let Some((_, _, st)) = &p.enc {
             for t in st.h.iter().chain(&st.c) {
-                be.fill(t, 0.0);
+                pb.fill(t, 0.0);
             }
         }
         p.prev_action.iter_mut().for_each(|a| *a = 0.0);
@@ -625,20 +654,21 @@ impl<B: Backend> Agent<B> {
 
     /// One action for observation `obs`, carrying the policy's state: deterministic
     /// (`μ`, `tanh(mean)`) or exploring (Gaussian noise for DDPG/TD3, a sample for SAC).
-    pub fn act(&mut self, be: &B, p: &mut Policy<B>, obs: &[f64], deterministic: bool) -> Vec<f64> {
+    /// The policy may live on another backend than the agent's (see [`Agent::policy_on`]).
+    pub fn act<P: Backend>(&mut self, pb: &P, p: &mut Policy<P>, obs: &[f64], deterministic: bool) -> Vec<f64> {
         let ad = self.act_dim;
         let mut x: Vec<f64> = obs.to_vec();
         if self.in_dim > self.obs_dim {
             x.extend(p.prev_action.iter().map(|&a| a as f64));
         }
-        upload(be, &p.x, &x);
-        let feat = match (&p.enc, self.actor_enc.as_ref().or(self.shared.as_ref())) {
+        upload(pb, &p.x, &x);
+        let feat = match (&p.enc, self.acting_enc()) {
             (Some((ps, work, st)), Some(e)) => {
-                e.rnn.forward(be, ps, &p.x, 1, 1, work, false, Some(st)).reshape(&[1, 1, e.rnn.hidden])
+                e.rnn.forward(pb, ps, &p.x, 1, 1, work, false, Some(st)).reshape(&[1, 1, e.rnn.hidden])
             }
             _ => p.x.reshape(&[1, 1, self.in_dim]),
         };
-        let out = host(be, &self.actor.mlp.forward(be, &p.head, &feat, 1, &p.work));
+        let out = host(pb, &self.actor.mlp.forward(pb, &p.head, &feat, 1, &p.work));
         let a: Vec<f64> = match self.cfg.rule {
             Rule::Sac if deterministic => out[..ad].iter().map(|m| m.tanh()).collect(),
             Rule::Sac => {

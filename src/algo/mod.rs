@@ -10,8 +10,10 @@
 //! Networks run on the backend; the losses are a few thousand numbers per update and are
 //! computed on the host in f64, written out like the paper's equations (see `agent.rs`).
 
+pub mod acting;
 pub mod agent;
 
+pub use acting::{Acting, ActingDevice};
 pub use agent::Agent;
 
 use anyhow::{bail, Result};

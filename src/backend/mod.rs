@@ -292,6 +292,8 @@ pub trait Backend {
 
     /// Human-readable description of the executor (printed at start).
     fn describe(&self) -> String;
+    /// Whether this is the CPU backend (tensors in host memory, ops run at the call).
+    fn is_cpu(&self) -> bool;
 
     /// A new zero-filled tensor.
     fn zeros(&self, shape: &[usize]) -> Self::Tensor;

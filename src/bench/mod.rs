@@ -1,6 +1,7 @@
 //! `rocp-gpu bench ...`: timing with medians over repeated runs, every backend in one process
 //! so ratios compare like with like.
 
+pub mod act;
 pub mod kernels;
 pub mod rnn;
 pub mod update;

@@ -117,17 +117,20 @@ impl<B: Backend> Params<B> {
         assert_eq!(self.values.len(), source.values.len(), "polyak between different layouts");
         be.polyak(&self.values, &source.values, rho);
     }
+    /// Zeroed values (and optimizer state) of layout `entries`, `len` elements in all.
+    pub fn zeros_like(be: &B, entries: &[Entry], len: usize) -> Params<B> {
+        Params {
+            values: be.zeros(&[len]),
+            grads: be.zeros(&[len]),
+            m: be.zeros(&[len]),
+            v: be.zeros(&[len]),
+            entries: entries.to_vec(),
+            step: 0,
+        }
+    }
     /// A copy of the values with the same layout (targets start as copies).
     pub fn clone_values(&self, be: &B) -> Params<B> {
-        let n = self.values.len();
-        let p = Params {
-            values: be.zeros(&[n]),
-            grads: be.zeros(&[n]),
-            m: be.zeros(&[n]),
-            v: be.zeros(&[n]),
-            entries: self.entries.clone(),
-            step: 0,
-        };
+        let p = Params::zeros_like(be, &self.entries, self.values.len());
         be.copy(&self.values, &p.values);
         p
     }

@@ -4,7 +4,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::algo::{self, AgentConfig, CellName, Encoder};
+use crate::algo::{self, ActingDevice, AgentConfig, CellName, Encoder};
 use crate::replay::EpisodeSampling;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -19,6 +19,8 @@ pub struct Config {
     pub steps: u64,
     /// auto gpu cpu software
     pub device: String,
+    /// where actions are computed: auto (the CPU when training on a GPU), train, cpu
+    pub acting_device: ActingDevice,
     /// random actions before the first update
     pub warmup_steps: u64,
     /// transitions (MLP agents) or whole episodes (recurrent agents) per update
@@ -74,6 +76,7 @@ impl Config {
             seed: 0,
             steps: paper_steps(env),
             device: "auto".into(),
+            acting_device: ActingDevice::Auto,
             warmup_steps: if rec { 10_000 } else { 1_000 },
             batch_size: if rec { 10 } else { 100 },
             buffer_capacity: if rec { 5_000 } else { 1_000_000 },

@@ -18,7 +18,7 @@ use std::path::Path;
 use anyhow::{anyhow, Result};
 
 use super::{checkpoint, eval_seed, Config};
-use crate::algo::Agent;
+use crate::algo::{Acting, Agent};
 use crate::backend::Backend;
 
 pub struct EvalSummary {
@@ -66,16 +66,16 @@ pub fn eval_checkpoint<B: Backend>(
         }
         None => None,
     };
-    let mut policy = agent.policy(be);
+    let mut policy = Acting::new(be, &agent, cfg.acting_device);
     let (mut returns, mut lengths, mut succ, mut has_succ) = (vec![], vec![], 0, false);
     let mut seq = 0u32;
     for ep in 0..episodes {
         let mut obs = env.reset(Some(eval_seed(seed, u64::MAX, ep as u64)));
-        agent.reset(be, &mut policy);
+        policy.reset(be, &agent);
         let (mut ret, mut t, mut ok) = (0.0, 0usize, false);
         loop {
             let state = env.state();
-            let a = agent.act(be, &mut policy, &obs, true);
+            let a = policy.act(be, &mut agent, &obs, true);
             let st = env.step(&a).map_err(|e| anyhow!("{e}"))?;
             if let Some((w, cid)) = writer.as_mut() {
                 let mem = policy.memory(be);

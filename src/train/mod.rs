@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 
 pub use config::Config;
 
-use crate::algo::agent::{Policy, UpdateStats};
-use crate::algo::Agent;
+use crate::algo::agent::UpdateStats;
+use crate::algo::{Acting, ActingDevice, Agent};
 use crate::backend::Backend;
 use crate::metrics::MetricsWriter;
 use crate::nn::HostRng;
@@ -127,15 +127,16 @@ fn evaluate<B: Backend>(
     seed: u64,
     k: u64,
     episodes: usize,
+    acting: ActingDevice,
 ) -> Result<(f64, f64, f64, f64, Option<f64>)> {
-    let mut policy: Policy<B> = agent.policy(be);
+    let mut policy = Acting::new(be, agent, acting);
     let (mut rets, mut lens, mut succ, mut has_succ) = (vec![], vec![], 0usize, false);
     for j in 0..episodes {
         let mut obs = env.reset(Some(eval_seed(seed, k, j as u64)));
-        agent.reset(be, &mut policy);
+        policy.reset(be, agent);
         let (mut ret, mut len, mut ok) = (0.0, 0usize, false);
         loop {
-            let a = agent.act(be, &mut policy, &obs, true);
+            let a = policy.act(be, agent, &obs, true);
             let st = env.step(&a).map_err(|e| anyhow!("evaluation: {e}"))?;
             ret += st.reward;
             len += 1;
@@ -291,7 +292,10 @@ fn run<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool, res
         indicatif::ProgressBar::hidden()
     };
 
-    let mut policy = agent.policy(be);
+    let mut policy = Acting::new(be, &agent, cfg.acting_device);
+    if progress {
+        eprintln!("acting on: {}", policy.describe(be));
+    }
     let mut obs = env.reset(Some(episode_seed(cfg.seed, ls.episodes)));
     let (mut ep_ret, mut ep_len) = (0.0, 0usize);
     let mut records = Vec::new();
@@ -303,7 +307,7 @@ fn run<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool, res
         let a: Vec<f64> = if step < cfg.warmup_steps {
             (0..ad).map(|_| 2.0 * warm_rng.unit() - 1.0).collect()
         } else {
-            agent.act(be, &mut policy, &obs, false)
+            policy.act(be, &mut agent, &obs, false)
         };
         let st = env.step(&a).map_err(|e| anyhow!("training step {step}: {e}"))?;
         ep_ret += if spec.id == "push-r-bump" { (st.reward > 0.0) as u8 as f64 } else { st.reward };
@@ -347,7 +351,7 @@ fn run<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool, res
         // episode ends (the reference's acting copy, fixed within an episode). The refresh
         // follows this step's update, so a checkpoint at an episode end holds the acting weights.
         if end || !recurrent {
-            agent.refresh(be, &mut policy);
+            policy.refresh(be, &agent);
         }
         bar.inc(1);
         ls.win_steps += 1;
@@ -355,7 +359,7 @@ fn run<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool, res
         if ls.step % cfg.eval_every == 0 || ls.step == cfg.steps {
             agent.parameter_check(be)?;
             let (mean, min, max, len, succ) =
-                evaluate(be, &mut agent, eval_env.as_mut(), cfg.seed, ls.evals, cfg.eval_episodes)?;
+                evaluate(be, &mut agent, eval_env.as_mut(), cfg.seed, ls.evals, cfg.eval_episodes, cfg.acting_device)?;
             ls.evals += 1;
             let win = win_start.elapsed().as_secs_f64().max(1e-9);
             let stats = &ls.win_stats;

@@ -186,6 +186,10 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         self.describe_static()
     }
 
+    fn is_cpu(&self) -> bool {
+        true
+    }
+
     fn zeros(&self, shape: &[usize]) -> CpuTensor<T> {
         let n = shape.iter().product();
         View::new(CpuBuffer::new(vec![T::ZERO; n]), shape)

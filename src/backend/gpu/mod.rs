@@ -380,6 +380,10 @@ impl Backend for GpuBackend {
         format!("wgpu {} [gemm kernel: {:?}]", describe_adapter(&self.info), self.gemm_variant)
     }
 
+    fn is_cpu(&self) -> bool {
+        false
+    }
+
     fn zeros(&self, shape: &[usize]) -> GpuTensor {
         let n: usize = shape.iter().product();
         // New buffers are zero-initialised by wgpu.
