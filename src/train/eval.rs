@@ -17,7 +17,7 @@ use std::path::Path;
 
 use anyhow::{anyhow, Result};
 
-use super::{checkpoint, eval_seed, Config};
+use super::{checkpoint, eval_episode, eval_seed, Config};
 use crate::algo::{Acting, Agent};
 use crate::backend::Backend;
 
@@ -70,50 +70,44 @@ pub fn eval_checkpoint<B: Backend>(
     let (mut returns, mut lengths, mut succ, mut has_succ) = (vec![], vec![], 0, false);
     let mut seq = 0u32;
     for ep in 0..episodes {
-        let mut obs = env.reset(Some(eval_seed(seed, u64::MAX, ep as u64)));
-        policy.reset(be, &agent);
-        let (mut ret, mut t, mut ok) = (0.0, 0usize, false);
-        loop {
-            let state = env.state();
-            let a = policy.act(be, &mut agent, &obs, true);
-            let st = env.step(&a).map_err(|e| anyhow!("{e}"))?;
-            if let Some((w, cid)) = writer.as_mut() {
-                let mem = policy.memory(be);
-                let mut msg = serde_json::json!({
-                    "episode": ep, "t": t, "obs": obs, "action": a, "reward": st.reward,
-                    "terminated": st.terminated, "truncated": st.truncated, "success": st.info.success.unwrap_or(false),
-                    "state": state,
-                    "h": mem.iter().map(|m| m.0.clone()).collect::<Vec<_>>(),
-                    "c": mem.iter().map(|m| m.1.clone()).collect::<Vec<_>>(),
-                });
-                if let Some(p) = st.info.final_pos {
-                    msg["final_pos"] = serde_json::json!(p);
-                }
-                if st.terminated || st.truncated {
-                    msg["next_obs"] = serde_json::json!(st.obs);
-                    msg["next_state"] = serde_json::json!(env.state());
-                }
-                seq += 1;
-                let now = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map(|d| d.as_nanos() as u64)
-                    .unwrap_or(0);
-                let header =
-                    mcap::records::MessageHeader { channel_id: *cid, sequence: seq, log_time: now, publish_time: now };
-                w.write_to_known_channel(&header, msg.to_string().as_bytes())?;
+        let mut record = |t: usize,
+                          obs: &[f64],
+                          state: Vec<f64>,
+                          a: &[f64],
+                          st: &rocp_envs::Step,
+                          policy: &Acting<B>,
+                          env: &dyn rocp_envs::Env|
+         -> Result<()> {
+            let Some((w, cid)) = writer.as_mut() else { return Ok(()) };
+            let mem = policy.memory(be);
+            let mut msg = serde_json::json!({
+                "episode": ep, "t": t, "obs": obs, "action": a, "reward": st.reward,
+                "terminated": st.terminated, "truncated": st.truncated, "success": st.info.success.unwrap_or(false),
+                "state": state,
+                "h": mem.iter().map(|m| m.0.clone()).collect::<Vec<_>>(),
+                "c": mem.iter().map(|m| m.1.clone()).collect::<Vec<_>>(),
+            });
+            if let Some(p) = st.info.final_pos {
+                msg["final_pos"] = serde_json::json!(p);
             }
-            ret += st.reward;
-            t += 1;
-            if let Some(s) = st.info.success {
-                has_succ = true;
-                ok |= s;
-            }
-            obs = st.obs;
             if st.terminated || st.truncated {
-                break;
+                msg["next_obs"] = serde_json::json!(st.obs);
+                msg["next_state"] = serde_json::json!(env.state());
             }
-        }
-        succ += ok as usize;
+            seq += 1;
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(0);
+            let header =
+                mcap::records::MessageHeader { channel_id: *cid, sequence: seq, log_time: now, publish_time: now };
+            w.write_to_known_channel(&header, msg.to_string().as_bytes())?;
+            Ok(())
+        };
+        let seed = eval_seed(seed, u64::MAX, ep as u64);
+        let (ret, t, ok) = eval_episode(be, &mut agent, &mut policy, env.as_mut(), seed, &mut record)?;
+        has_succ |= ok.is_some();
+        succ += ok.unwrap_or(false) as usize;
         returns.push(ret);
         lengths.push(t);
     }

@@ -118,6 +118,40 @@ fn eval_seed(seed: u64, k: u64, j: u64) -> u64 {
     episode_seed(seed ^ 0x5EED_E7A1_0000_0001, k.wrapping_mul(1 << 20).wrapping_add(j))
 }
 
+/// One deterministic episode from `seed` (the policy's state reset first): return, length and
+/// whether it succeeded (None when the env has no success signal). `on_step(t, obs, state,
+/// action, step, policy, env)` sees each step with the env's state before it (recordings).
+pub(crate) type OnStep<'a, B> =
+    dyn FnMut(usize, &[f64], Vec<f64>, &[f64], &rocp_envs::Step, &Acting<B>, &dyn rocp_envs::Env) -> Result<()> + 'a;
+
+pub(crate) fn eval_episode<B: Backend>(
+    be: &B,
+    agent: &mut Agent<B>,
+    policy: &mut Acting<B>,
+    env: &mut dyn rocp_envs::Env,
+    seed: u64,
+    on_step: &mut OnStep<'_, B>,
+) -> Result<(f64, usize, Option<bool>)> {
+    let mut obs = env.reset(Some(seed));
+    policy.reset(be, agent);
+    let (mut ret, mut len, mut success) = (0.0, 0usize, None);
+    loop {
+        let state = env.state();
+        let a = policy.act(be, agent, &obs, true);
+        let st = env.step(&a).map_err(|e| anyhow!("evaluation: {e}"))?;
+        on_step(len, &obs, state, &a, &st, policy, &*env)?;
+        ret += st.reward;
+        len += 1;
+        if let Some(s) = st.info.success {
+            success = Some(success.unwrap_or(false) | s);
+        }
+        obs = st.obs;
+        if st.terminated || st.truncated {
+            return Ok((ret, len, success));
+        }
+    }
+}
+
 /// Deterministic evaluation `k`: `episodes` episodes of the current actor; (mean, min, max
 /// return, mean length, success rate).
 fn evaluate<B: Backend>(
@@ -132,24 +166,10 @@ fn evaluate<B: Backend>(
     let mut policy = Acting::new(be, agent, acting);
     let (mut rets, mut lens, mut succ, mut has_succ) = (vec![], vec![], 0usize, false);
     for j in 0..episodes {
-        let mut obs = env.reset(Some(eval_seed(seed, k, j as u64)));
-        policy.reset(be, agent);
-        let (mut ret, mut len, mut ok) = (0.0, 0usize, false);
-        loop {
-            let a = policy.act(be, agent, &obs, true);
-            let st = env.step(&a).map_err(|e| anyhow!("evaluation: {e}"))?;
-            ret += st.reward;
-            len += 1;
-            if let Some(s) = st.info.success {
-                has_succ = true;
-                ok |= s;
-            }
-            obs = st.obs;
-            if st.terminated || st.truncated {
-                break;
-            }
-        }
-        succ += ok as usize;
+        let (ret, len, ok) =
+            eval_episode(be, agent, &mut policy, env, eval_seed(seed, k, j as u64), &mut |_, _, _, _, _, _, _| Ok(()))?;
+        has_succ |= ok.is_some();
+        succ += ok.unwrap_or(false) as usize;
         rets.push(ret);
         lens.push(len as f64);
     }
