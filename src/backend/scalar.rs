@@ -173,11 +173,21 @@ pub fn fast_exp_f32(x: f32) -> f32 {
     e * f32::from_bits(bits)
 }
 
-/// `tanh(x) = sign(x)·(1 − 2/(e^{2|x|} + 1))`.
+/// `tanh(x) = sign(x)·(1 − 2/(e^{2|x|} + 1))`; below |x| = 0.4, where that difference cancels
+/// (relative error up to 1e-5 near 0), the odd Taylor series to x^11 (relative error < 1e-7).
+/// Both are computed and one selected, so the loops calling it still vectorise.
 #[inline(always)]
 pub fn fast_tanh_f32(x: f32) -> f32 {
     let a = x.abs();
-    let t = 1.0 - 2.0 / (fast_exp_f32(2.0 * a) + 1.0);
+    let big = 1.0 - 2.0 / (fast_exp_f32(2.0 * a) + 1.0);
+    let a2 = a * a;
+    let mut p = -1_382.0 / 155_925.0f32;
+    p = p * a2 + 62.0 / 2_835.0;
+    p = p * a2 - 17.0 / 315.0;
+    p = p * a2 + 2.0 / 15.0;
+    p = p * a2 - 1.0 / 3.0;
+    let small = a + a * a2 * p;
+    let t = if a < 0.4 { small } else { big };
     if x < 0.0 {
         -t
     } else if x >= 0.0 {
@@ -205,6 +215,20 @@ mod tests {
         }
         assert!(worst_exp < 3e-7, "exp relative error {worst_exp}");
         assert!(worst_tanh < 2e-7, "tanh absolute error {worst_tanh}");
+        // relative error near zero, where 1 − 2/(e^{2x} + 1) cancels
+        let mut worst_rel = 0.0f64;
+        for i in 1..20_000 {
+            let x = (i as f32 * 1e-4 - 1.0) * 1.3; // −1.3 .. 1.3, crossing both switch points
+            let want = (x as f64).tanh();
+            if want != 0.0 {
+                worst_rel = worst_rel.max(((fast_tanh_f32(x) as f64 - want) / want).abs());
+            }
+        }
+        for x in [1e-30f32, 1e-8, 1e-4, -7.5e-3, 0.3999, 0.4, 0.4001] {
+            let want = (x as f64).tanh();
+            worst_rel = worst_rel.max(((fast_tanh_f32(x) as f64 - want) / want).abs());
+        }
+        assert!(worst_rel < 5e-7, "tanh relative error {worst_rel}");
         assert!(fast_exp_f32(f32::NAN).is_nan() && fast_tanh_f32(f32::NAN).is_nan());
         assert_eq!(fast_tanh_f32(1e9), 1.0);
         assert_eq!(fast_tanh_f32(-1e9), -1.0);
