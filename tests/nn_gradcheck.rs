@@ -126,6 +126,35 @@ fn mlp_gradients() {
     }
 }
 
+/// `Mlp::input_grad` gives `Mlp::backward`'s input gradient in the asked columns, and leaves the
+/// parameter gradients alone.
+#[test]
+fn mlp_input_grad_equals_backward_columns() {
+    let be = Be::new();
+    let mut rng = Rng::fresh("mlp input grad");
+    for (modules, out_act) in [(1, Act::Tanh), (2, Act::Identity)] {
+        let mut pb = ParamsBuilder::new();
+        let mlp = Mlp::declare(&mut pb, "", modules, &[6, 8, 8, 1], out_act, &mut HostRng::new(rng.next_u64()));
+        let ps = pb.build(&be);
+        let x = up(&be, &rng.vec(modules * 5 * 6), &[modules, 5, 6]);
+        let w = mlp.work(&be, 5);
+        mlp.forward(&be, &ps, &x, 5, &w);
+        let gt = up(&be, &rng.vec(modules * 5), &[modules, 5, 1]);
+        let dx = be.zeros(&[modules, 5, 6]);
+        ps.zero_grads(&be);
+        mlp.backward(&be, &ps, &x, 5, &w, &gt, Some(&dx));
+        let full = be.read(&dx);
+        let before = be.read(&ps.grads);
+        let cols = be.zeros(&[modules, 5, 2]);
+        mlp.input_grad(&be, &ps, 5, &w, &gt, 4..6, &cols);
+        let want: Vec<f64> = (0..modules * 5).flat_map(|r| full[r * 6 + 4..r * 6 + 6].to_vec()).collect();
+        let got = be.read(&cols);
+        let err = rel_err(&got, &want);
+        assert!(err < 1e-14, "M={modules}: input_grad vs backward's dx columns: relative error {err:.2e}");
+        assert_eq!(be.read(&ps.grads), before, "input_grad changed the parameter gradients");
+    }
+}
+
 fn rnn_fd(cell: Cell, modules: usize, rng: &mut Rng) {
     let be = Be::new();
     let (t, b, inp, h) = (5, 3, 3, 4);

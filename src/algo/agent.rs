@@ -479,14 +479,16 @@ impl<B: Backend> Agent<B> {
                 qpi[i] = qa[k * n + i];
             }
             upload(be, &dq_t, &dqa);
-            self.critic.mlp.backward(be, &self.critic.ps, &xa, n, &self.critic.work, &dq_t, Some(&dxq));
-            let dxa = host(be, &dxq);
-            // dL/da: the critics' input gradient in the action columns
+            // dL/da: the critics' input gradient in the action columns (the critics already
+            // stepped, so their parameter gradients are not needed)
+            let dxa_t = self.dxq.sub(0, &[nq, n, ad]);
+            self.critic.mlp.input_grad(be, &self.critic.ps, n, &self.critic.work, &dq_t, f..f + ad, &dxa_t);
+            let dxa = host(be, &dxa_t);
             let mut da = vec![0.0; n * ad];
             for k in 0..nq {
                 for i in 0..n {
                     for d in 0..ad {
-                        da[i * ad + d] += dxa[(k * n + i) * (f + ad) + f + d];
+                        da[i * ad + d] += dxa[(k * n + i) * ad + d];
                     }
                 }
             }

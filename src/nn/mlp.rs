@@ -1,8 +1,10 @@
 //! MLP heads: Linear layers with ReLU between them and an optional output activation, laid out
 //! like `nn.Sequential(Linear, ReLU, Linear, ReLU, Linear)` (names `0.weight`, `2.weight`, ...).
 
+use std::ops::Range;
+
 use super::{HostRng, Linear, Params, ParamsBuilder};
-use crate::backend::{Act, Backend, Binary, TensorView};
+use crate::backend::{Act, Backend, Binary, Gemm, TensorView};
 
 #[derive(Clone, Debug)]
 pub struct Mlp {
@@ -19,6 +21,8 @@ pub struct MlpWork<B: Backend> {
     dacts: Vec<B::Tensor>,
     /// Gradient of each layer's pre-activation.
     dpres: Vec<B::Tensor>,
+    /// Columns of the first layer's weight (`[M·out, cols]`, see [`Mlp::input_grad`]).
+    wcols: B::Tensor,
 }
 
 impl Mlp {
@@ -50,7 +54,14 @@ impl Mlp {
     pub fn work<B: Backend>(&self, be: &B, rows: usize) -> MlpWork<B> {
         let m = self.modules();
         let alloc = || self.layers.iter().map(|l| be.zeros(&[m * rows * l.outputs])).collect::<Vec<_>>();
-        MlpWork { rows, acts: alloc(), dacts: alloc(), dpres: alloc() }
+        let first = &self.layers[0];
+        MlpWork {
+            rows,
+            acts: alloc(),
+            dacts: alloc(),
+            dpres: alloc(),
+            wcols: be.zeros(&[m * first.outputs * first.inputs]),
+        }
     }
 
     fn act_of(&self, i: usize) -> Act {
@@ -111,6 +122,49 @@ impl Mlp {
                 )
             };
             l.backward(be, ps, &input, &dpre, dx_i.as_ref());
+        }
+    }
+
+    /// The input gradient alone, in columns `cols` of the input: `dx = (∂out/∂x[:, cols])ᵀ·dout`
+    /// (`[M, n, cols.len()]`), the same values as [`Mlp::backward`]'s `dx` in those columns. No
+    /// parameter gradient is computed (the actor's step needs only ∂Q/∂a of the critics).
+    pub fn input_grad<B: Backend>(
+        &self,
+        be: &B,
+        ps: &Params<B>,
+        n: usize,
+        w: &MlpWork<B>,
+        dout: &B::Tensor,
+        cols: Range<usize>,
+        dx: &B::Tensor,
+    ) {
+        let (m, last) = (self.modules(), self.layers.len() - 1);
+        let mut dact = dout.clone();
+        for i in (0..=last).rev() {
+            let l = &self.layers[i];
+            let y = self.view::<B>(&w.acts[i], n, l.outputs);
+            let dpre = self.view::<B>(&w.dpres[i], n, l.outputs);
+            let dpre = match self.act_of(i) {
+                Act::Identity => dact.clone(),
+                Act::Relu => {
+                    be.binary(Binary::ReluGrad, &dact, &y, &dpre);
+                    dpre
+                }
+                Act::Tanh => {
+                    be.binary(Binary::TanhGrad, &dact, &y, &dpre);
+                    dpre
+                }
+            };
+            if i > 0 {
+                dact = self.view::<B>(&w.dacts[i - 1], n, self.layers[i - 1].outputs);
+                be.gemm(&dpre, &ps.value(&l.weight), None, &dact, Gemm::nn());
+            } else {
+                // dx[:, cols] = dpre·W[:, cols]: the weight's columns first, as a [M, out, c] matrix
+                let wc = w.wcols.sub(0, &[m, l.outputs, cols.len()]);
+                let wv = ps.value(&l.weight).reshape(&[m * l.outputs, l.inputs]);
+                be.copy_cols(&wv, cols.start, &wc.reshape(&[m * l.outputs, cols.len()]), 0, cols.len());
+                be.gemm(&dpre, &wc, None, dx, Gemm::nn());
+            }
         }
     }
 }
