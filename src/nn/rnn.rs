@@ -11,7 +11,7 @@
 //! `[G·H, in]`, `weight_hh_l{k}` `[G·H, H]`, `bias_ih_l{k}`, `bias_hh_l{k}` (module dim first).
 
 use super::{HostRng, Params, ParamsBuilder};
-use crate::backend::{Backend, Cell, Gemm, RnnBackward, RnnForward, RnnShape, TensorView};
+use crate::backend::{Backend, Binary, Cell, Gemm, RnnBackward, RnnForward, RnnShape, TensorView};
 
 #[derive(Clone, Debug)]
 pub struct Rnn {
@@ -29,6 +29,10 @@ struct LayerWork<B: Backend> {
     hs: B::Tensor,
     cs: B::Tensor,
     cache: B::Tensor,
+    /// `b_ih + b_hh` (LSTM, VRNN: both only appear summed, so the steps add them at once and
+    /// the input projection needs no bias pass over its `T·B·G·H` outputs)
+    bias: B::Tensor,
+    /// Contiguous outputs `[M, T, B, H]` (M > 1; one module's outputs are a view of `hs`).
     out: B::Tensor,
     dxp: B::Tensor,
     da: B::Tensor,
@@ -83,6 +87,22 @@ impl Rnn {
         RnnShape { cell: self.cell, modules: self.modules, steps: t, batch: b, hidden: self.hidden }
     }
 
+    /// Whether the steps add `b_ih + b_hh` (`LayerWork::bias`) rather than the input projection
+    /// `b_ih`: not for GRU, whose `b_hn` sits inside the reset product.
+    fn summed_bias(&self) -> bool {
+        self.cell != Cell::Gru
+    }
+
+    /// Layer outputs `[M, T, B, H]` of the last forward over `t` steps of `b` sequences.
+    fn outputs<B: Backend>(&self, lw: &LayerWork<B>, t: usize, b: usize) -> B::Tensor {
+        let (m, h) = (self.modules, self.hidden);
+        if m == 1 {
+            lw.hs.sub(b * h, &[1, t, b, h])
+        } else {
+            lw.out.sub(0, &[m, t, b, h])
+        }
+    }
+
     pub fn work<B: Backend>(&self, be: &B, t_max: usize, b_max: usize) -> RnnWork<B> {
         let (m, h, gh) = (self.modules, self.hidden, self.cell.gates() * self.hidden);
         let n = t_max * b_max;
@@ -92,7 +112,8 @@ impl Rnn {
                 hs: be.zeros(&[m * (t_max + 1) * b_max * h]),
                 cs: be.zeros(&[m * (t_max + 1) * b_max * h]),
                 cache: be.zeros(&[(m * n * self.cell.cache_width() * h).max(1)]),
-                out: be.zeros(&[m * n * h]),
+                bias: be.zeros(&[m * gh]),
+                out: be.zeros(&[if m == 1 { 1 } else { m * n * h }]),
                 dxp: be.zeros(&[m * n * gh]),
                 da: be.zeros(&[m * n * gh]),
                 carry: be.zeros(&[m * b_max * h]),
@@ -135,13 +156,16 @@ impl Rnn {
                 t * b,
                 if l == 0 { self.input } else { h },
             ]);
-            be.gemm(
-                &inp,
-                &ps.value(&self.name("weight_ih", l)),
-                Some(&ps.value(&self.name("bias_ih", l))),
-                &xp,
-                Gemm::nt(),
-            );
+            let (b_ih, b_hh) = (ps.value(&self.name("bias_ih", l)), ps.value(&self.name("bias_hh", l)));
+            let bias = if self.summed_bias() {
+                let sum = lw.bias.sub(0, &[m, gh]);
+                be.binary(Binary::Add, &b_ih, &b_hh, &sum);
+                be.gemm(&inp, &ps.value(&self.name("weight_ih", l)), None, &xp, Gemm::nt());
+                sum
+            } else {
+                be.gemm(&inp, &ps.value(&self.name("weight_ih", l)), Some(&b_ih), &xp, Gemm::nt());
+                b_hh
+            };
             let hs = lw.hs.sub(0, &[m, t + 1, b, h]);
             let cs = lw.cs.sub(0, &[m, t + 1, b, h]);
             for md in 0..m {
@@ -166,16 +190,18 @@ impl Rnn {
             let f = RnnForward {
                 xp: &xp,
                 w_hh: &ps.value(&self.name("weight_hh", l)),
-                b_hh: &ps.value(&self.name("bias_hh", l)),
+                b_hh: &bias,
                 hs: &hs,
                 cs: lstm.then_some(&cs),
                 cache: (keep && self.cell != Cell::Vrnn).then_some(&cache),
             };
             be.rnn_forward(&shape, &f);
             // contiguous outputs [M, T, B, H] for the next layer and the heads
-            let out = lw.out.sub(0, &[m, t, b, h]);
+            let out = self.outputs(lw, t, b);
             for md in 0..m {
-                be.copy(&hs.sub((md * (t + 1) + 1) * b * h, &[t * b * h]), &out.sub(md * t * b * h, &[t * b * h]));
+                if m > 1 {
+                    be.copy(&hs.sub((md * (t + 1) + 1) * b * h, &[t * b * h]), &out.sub(md * t * b * h, &[t * b * h]));
+                }
                 if let Some(st) = state {
                     be.copy(&hs.sub((md * (t + 1) + t) * b * h, &[b * h]), &st.h[l].sub(md * b * h, &[b * h]));
                     if lstm {
@@ -235,7 +261,7 @@ impl Rnn {
             let (in_dim, input) = if l == 0 {
                 (self.input, x.reshape(&[x.len() / (t * b * self.input), t * b, self.input]))
             } else {
-                (h, w.layers[l - 1].out.sub(0, &[m, t * b, h]))
+                (h, self.outputs(&w.layers[l - 1], t, b).reshape(&[m, t * b, h]))
             };
             // input weights: dW_ih += dxpᵀ·x, db_ih += Σ dxp (all steps at once)
             be.gemm(&dxp, &input, None, &ps.grad(&self.name("weight_ih", l)), Gemm::tn().accumulate());

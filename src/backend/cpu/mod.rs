@@ -115,6 +115,7 @@ impl<T: Scalar> CpuBackend<T> {
         let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len());
         let stamp = w.stamp();
         let mut cache = self.transposed.lock().unwrap();
+        let mut old = None;
         if let Some(i) = cache.iter().position(|e| e.key == key) {
             let e = cache.remove(i);
             if e.stamp == stamp {
@@ -122,22 +123,28 @@ impl<T: Scalar> CpuBackend<T> {
                 cache.insert(0, e);
                 return data;
             }
+            // the weights changed (an Adam step): refill the old copy unless a caller still holds it
+            old = Arc::try_unwrap(e.data).ok();
         }
         let src = &wd[w.range()];
-        let mut data = vec![T::ZERO; src.len()];
-        for md in 0..modules {
-            let (s, d) = (&src[md * rows * cols..][..rows * cols], &mut data[md * rows * cols..][..rows * cols]);
-            // in 16x16 tiles, so both sides stay in cache lines
-            for r0 in (0..rows).step_by(16) {
-                for c0 in (0..cols).step_by(16) {
-                    for r in r0..(r0 + 16).min(rows) {
-                        for c in c0..(c0 + 16).min(cols) {
-                            d[c * rows + r] = s[r * cols + c];
+        let mut data = old.unwrap_or_else(|| vec![T::ZERO; src.len()]);
+        // blocks of 8 output rows, in tiles of 32 input rows: 8 output lines written whole, which
+        // stays in L1 even with the power-of-two stride between them
+        const ROWS: usize = 8;
+        assert_eq!(data.len(), modules * rows * cols, "transposed: weights of {modules} modules of {rows}x{cols}");
+        data.par_chunks_mut(rows * cols).enumerate().for_each(|(md, dm)| {
+            let s = &src[md * rows * cols..][..rows * cols];
+            dm.par_chunks_mut(ROWS * rows).enumerate().for_each(|(blk, d)| {
+                for r0 in (0..rows).step_by(32) {
+                    for (dc, d) in d.chunks_exact_mut(rows).enumerate() {
+                        let c = blk * ROWS + dc;
+                        for r in r0..(r0 + 32).min(rows) {
+                            d[r] = s[r * cols + c];
                         }
                     }
                 }
-            }
-        }
+            })
+        });
         let data = Arc::new(data);
         cache.insert(0, Transposed { key, stamp, data: data.clone() });
         cache.truncate(TRANSPOSED_KEPT);
@@ -414,15 +421,25 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let inv_sqrt_c2 = f(1.0 / c2.sqrt());
         let g = grads.r();
         let (mut pd, mut md, mut vd) = (params.w(), m.w(), v.w());
-        for i in 0..n {
-            let gi = g[grads.offset + i];
-            let mi = &mut md[m.offset + i];
-            *mi = b1 * *mi + (T::ONE - b1) * gi;
-            let vi = &mut vd[v.offset + i];
-            *vi = b2 * *vi + (T::ONE - b2) * gi * gi;
-            let denom = vi.sqrt() * inv_sqrt_c2 + eps;
-            let p = &mut pd[params.offset + i];
-            *p = *p - step * *mi / denom;
+        let (ps, ms, vs, gs) = (&mut pd[params.range()], &mut md[m.range()], &mut vd[v.range()], &g[grads.range()]);
+        // separate slices, so that the loop vectorises
+        let run = |p: &mut [T], m: &mut [T], v: &mut [T], g: &[T]| {
+            for (((p, m), v), &g) in p.iter_mut().zip(m).zip(v).zip(g) {
+                *m = b1 * *m + (T::ONE - b1) * g;
+                *v = b2 * *v + (T::ONE - b2) * g * g;
+                let denom = v.sqrt() * inv_sqrt_c2 + eps;
+                *p = *p - step * *m / denom;
+            }
+        };
+        if n >= 1 << 16 {
+            const CHUNK: usize = 1 << 14;
+            ps.par_chunks_mut(CHUNK)
+                .zip(ms.par_chunks_mut(CHUNK))
+                .zip(vs.par_chunks_mut(CHUNK))
+                .zip(gs.par_chunks(CHUNK))
+                .for_each(|(((p, m), v), g)| run(p, m, v, g));
+        } else {
+            run(ps, ms, vs, gs);
         }
     }
 
@@ -432,9 +449,17 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let rho = T::from_f64(rho as f64);
         let s = source.r();
         let mut t = target.w();
-        let (ts, ss) = (target.range(), &s[source.range()]);
-        for (x, &y) in t[ts].iter_mut().zip(ss) {
-            *x = rho * *x + (T::ONE - rho) * y;
+        let (ts, ss) = (&mut t[target.range()], &s[source.range()]);
+        let run = |t: &mut [T], s: &[T]| {
+            for (x, &y) in t.iter_mut().zip(s) {
+                *x = rho * *x + (T::ONE - rho) * y;
+            }
+        };
+        if ts.len() >= 1 << 16 {
+            const CHUNK: usize = 1 << 14;
+            ts.par_chunks_mut(CHUNK).zip(ss.par_chunks(CHUNK)).for_each(|(t, s)| run(t, s));
+        } else {
+            run(ts, ss);
         }
     }
 
