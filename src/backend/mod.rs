@@ -364,10 +364,23 @@ pub trait Backend {
         }
     }
 
-    /// Every BPTT step, `t = T−1 … 0` ([`Backend::rnn_step_backward`] each).
-    fn rnn_backward(&self, shape: &RnnShape, g: &RnnBackward<Self::Tensor>) {
+    /// Every BPTT step, `t = T−1 … 0` ([`Backend::rnn_step_backward`] each). With `bias_grads`
+    /// `(db_ih, db_hh)` (each `[M, G·H]`), also the bias gradients: `db_ih += Σ_{t,b} dxp` and
+    /// `db_hh += Σ_{t,b} da` (`dxp` for LSTM and VRNN), as [`Backend::sum_rows`] would add them;
+    /// an executor may sum while the steps write (the CPU does).
+    fn rnn_backward(
+        &self,
+        shape: &RnnShape,
+        g: &RnnBackward<Self::Tensor>,
+        bias_grads: Option<(&Self::Tensor, &Self::Tensor)>,
+    ) {
         for t in (0..shape.steps).rev() {
             self.rnn_step_backward(shape, t, g);
+        }
+        if let Some((db_ih, db_hh)) = bias_grads {
+            let rows = [shape.modules, shape.steps * shape.batch, shape.gh()];
+            self.sum_rows(&g.dxp.reshape(&rows), None, db_ih, false, true);
+            self.sum_rows(&g.da.unwrap_or(g.dxp).reshape(&rows), None, db_hh, false, true);
         }
     }
 }

@@ -256,16 +256,16 @@ impl Rnn {
                 da: gru.then_some(&da),
                 carry: &carry,
             };
-            be.rnn_backward(&shape, &g);
+            let (db_ih, db_hh) = (ps.grad(&self.name("bias_ih", l)), ps.grad(&self.name("bias_hh", l)));
+            be.rnn_backward(&shape, &g, Some((&db_ih, &db_hh)));
             let rec = if gru { &da } else { &dxp };
             let (in_dim, input) = if l == 0 {
                 (self.input, x.reshape(&[x.len() / (t * b * self.input), t * b, self.input]))
             } else {
                 (h, self.outputs(&w.layers[l - 1], t, b).reshape(&[m, t * b, h]))
             };
-            // input weights: dW_ih += dxpᵀ·x, db_ih += Σ dxp (all steps at once)
+            // input weights: dW_ih += dxpᵀ·x (all steps at once; the biases' came with BPTT)
             be.gemm(&dxp, &input, None, &ps.grad(&self.name("weight_ih", l)), Gemm::tn().accumulate());
-            be.sum_rows(&dxp, None, &ps.grad(&self.name("bias_ih", l)), false, true);
             // recurrent weights: dW_hh += daᵀ·h_prev, per module (h_prev = hs[0..T])
             let gw = ps.grad(&self.name("weight_hh", l));
             for md in 0..m {
@@ -273,7 +273,6 @@ impl Rnn {
                 let hp = hs.sub(md * (t + 1) * b * h, &[t * b, h]);
                 be.gemm(&a, &hp, None, &gw.sub(md * gh * h, &[gh, h]), Gemm::tn().accumulate());
             }
-            be.sum_rows(rec, None, &ps.grad(&self.name("bias_hh", l)), false, true);
             // gradient of the input: the layer below's output, or the caller's dx
             let w_ih = ps.value(&self.name("weight_ih", l));
             if l > 0 {

@@ -511,15 +511,20 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
-        rnn::backward(shape, t..t + 1, g);
+        rnn::backward(shape, t..t + 1, g, None);
     }
 
     fn rnn_forward(&self, shape: &RnnShape, f: &RnnForward<CpuTensor<T>>) {
         rnn::forward(self, shape, 0..shape.steps, f);
     }
 
-    fn rnn_backward(&self, shape: &RnnShape, g: &RnnBackward<CpuTensor<T>>) {
-        rnn::backward(shape, 0..shape.steps, g);
+    fn rnn_backward(
+        &self,
+        shape: &RnnShape,
+        g: &RnnBackward<CpuTensor<T>>,
+        bias_grads: Option<(&CpuTensor<T>, &CpuTensor<T>)>,
+    ) {
+        rnn::backward(shape, 0..shape.steps, g, bias_grads);
     }
 }
 

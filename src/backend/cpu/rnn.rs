@@ -17,7 +17,7 @@ use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
 use super::{CpuBackend, CpuTensor, Scalar};
-use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape};
+use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape, TensorView};
 
 /// A buffer the step threads share (see the module note for why this is sound).
 #[derive(Clone, Copy)]
@@ -423,11 +423,20 @@ struct Bwd<'a, T> {
     dxp: Shared<T>,
     da: Option<Shared<T>>,
     carry: Shared<T>,
+    /// Sums of `dxp` and (GRU) of `da` over the steps so far, `[M, G·H]` each, when the caller
+    /// wants the bias gradients: added while the values are in cache, not in another pass.
+    sums: Option<(Shared<f64>, Option<Shared<f64>>)>,
 }
 
 /// BPTT steps `steps`, last first: `dh = mask·dh_out[t] + da[t+1]·W_hh`, then the gate
-/// gradients into `dxp[t]` (GRU also `da[t]`) and the new `carry`.
-pub(super) fn backward<T: Scalar>(s: &RnnShape, steps: Range<usize>, g: &RnnBackward<CpuTensor<T>>) {
+/// gradients into `dxp[t]` (GRU also `da[t]`) and the new `carry`; the bias gradients into
+/// `bias_grads` (see `Backend::rnn_backward`).
+pub(super) fn backward<T: Scalar>(
+    s: &RnnShape,
+    steps: Range<usize>,
+    g: &RnnBackward<CpuTensor<T>>,
+    bias_grads: Option<(&CpuTensor<T>, &CpuTensor<T>)>,
+) {
     if steps.is_empty() {
         return;
     }
@@ -438,6 +447,10 @@ pub(super) fn backward<T: Scalar>(s: &RnnShape, steps: Range<usize>, g: &RnnBack
     let mut dxp = g.dxp.w();
     let mut da = g.da.map(|d| d.w());
     let mut carry = g.carry.w();
+    let (m, gh) = (s.modules, s.gh());
+    // f64 like `sum_rows`, whose sums these replace
+    let mut sum_x = vec![0.0f64; if bias_grads.is_some() { m * gh } else { 0 }];
+    let mut sum_a = vec![0.0f64; if bias_grads.is_some() && g.da.is_some() { m * gh } else { 0 }];
     let ctx = Bwd {
         s,
         dh_out: &dh_out[g.dh_out.range()],
@@ -449,6 +462,7 @@ pub(super) fn backward<T: Scalar>(s: &RnnShape, steps: Range<usize>, g: &RnnBack
         dxp: Shared::new(&mut dxp[g.dxp.range()]),
         da: da.as_mut().map(|v| Shared::new(&mut v[g.da.unwrap().range()])),
         carry: Shared::new(&mut carry[g.carry.range()]),
+        sums: bias_grads.map(|_| (Shared::new(&mut sum_x), g.da.map(|_| Shared::new(&mut sum_a)))),
     };
     let plan = Plan::new(s, steps.len());
     run_steps(
@@ -460,6 +474,18 @@ pub(super) fn backward<T: Scalar>(s: &RnnShape, steps: Range<usize>, g: &RnnBack
             backward_task(&ctx, t, md, units, scratch)
         },
     );
+    drop((dh_out, w, hs, cache, mask, cs, dxp, da, carry));
+    if let Some((db_ih, db_hh)) = bias_grads {
+        let add = |db: &CpuTensor<T>, sums: &[f64]| {
+            assert_eq!(db.len(), m * gh, "rnn bias gradient: {:?} for {s:?}", db.shape);
+            let r = db.range();
+            for (o, &v) in db.w()[r].iter_mut().zip(sums) {
+                *o = *o + T::from_f64(v);
+            }
+        };
+        add(db_ih, &sum_x);
+        add(db_hh, if g.da.is_some() { &sum_a } else { &sum_x });
+    }
 }
 
 multiversion!(fn backward_task(ctx: &Bwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) => backward_task_body);
@@ -529,6 +555,19 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: R
                     let d = dh[j] + mr * dh_out[j];
                     dv[j] = d * (T::ONE - y[j] * y[j]);
                 }
+            }
+        }
+        if let Some((sum_x, sum_a)) = ctx.sums {
+            // SAFETY: as above (the sums of `units` of module md are this task's alone)
+            let add = |sums: Shared<f64>, src: Shared<T>| {
+                for k in 0..s.cell.gates() {
+                    let (acc, d) = unsafe { (sums.get_mut(md * gh + k * h + j0, n), src.get(xi + k * h, n)) };
+                    acc.iter_mut().zip(d).for_each(|(a, &v)| *a += v.to_f64());
+                }
+            };
+            add(sum_x, ctx.dxp);
+            if let Some(sum_a) = sum_a {
+                add(sum_a, ctx.da.unwrap());
             }
         }
     }
