@@ -131,7 +131,7 @@ enum EnvsWhat {
 #[derive(Subcommand)]
 enum BenchWhat {
     /// One recurrent summarizer unroll at the paper's size (B=10, T=201, 2x256), forward only
-    /// and forward+BPTT, M = 1 and 5 modules, on the CPU backend and every adapter.
+    /// and forward+BPTT, M = 1, 2 and 5 modules, on the CPU backend and every adapter.
     Rnn {
         #[arg(long, default_value_t = 5)]
         samples: usize,

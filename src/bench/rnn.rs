@@ -1,5 +1,5 @@
 //! `rocp-gpu bench rnn`: one summarizer unroll at the paper's size (B=10 episodes, T=201
-//! observations, 2 layers x 256), forward only and forward + BPTT, M = 1 and 5 modules.
+//! observations, 2 layers x 256), forward only and forward + BPTT, M = 1, 2 (twin critics) and 5 modules.
 
 use anyhow::Result;
 
@@ -76,7 +76,7 @@ pub fn run(samples: usize, cells: &[Cell], cpu_only: bool) -> Result<Vec<Row>> {
         .filter_map(|a| GpuBackend::new(a).map_err(|e| eprintln!("skipping adapter: {e}")).ok())
         .collect();
     for &cell in cells {
-        for modules in [1, 5] {
+        for modules in [1, 2, 5] {
             let (f, t, _) = time_rnn(&cpu, &|| {}, &|| 0, cell, modules, samples);
             rows.push(Row {
                 backend: cpu.describe(),

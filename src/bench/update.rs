@@ -4,7 +4,7 @@
 use anyhow::Result;
 
 use super::median_time;
-use crate::algo::{Agent, AgentConfig, ALGOS};
+use crate::algo::{Agent, AgentConfig, Rule, ALGOS};
 use crate::backend::cpu::CpuBackend;
 use crate::backend::device;
 use crate::backend::gpu::GpuBackend;
@@ -47,8 +47,12 @@ fn batch(t: usize, b: usize, od: usize, ad: usize, seed: u64) -> Batch {
     }
 }
 
+/// Median ms per update. Each timed call runs one full cycle of updates (TD3: `policy_delay`
+/// of them, one with the actor's step), so the median is the average update, not the shorter
+/// critic-only one.
 fn time_update<B: Backend>(be: &B, sync: &dyn Fn(), algo: &str, t: usize, samples: usize) -> Result<f64> {
     let cfg = AgentConfig::paper(algo)?;
+    let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 };
     let (od, ad) = (3, 1);
     let (t, b) = if cfg.recurrent() { (t, 10) } else { (1, 100) };
     let mut agent = Agent::new(be, cfg, od, ad, t, b, 1);
@@ -56,8 +60,10 @@ fn time_update<B: Backend>(be: &B, sync: &dyn Fn(), algo: &str, t: usize, sample
     let mut err = None;
     let ms = median_time(
         || {
-            if let Err(e) = agent.update(be, &bt) {
-                err = Some(e);
+            for _ in 0..cycle {
+                if let Err(e) = agent.update(be, &bt) {
+                    err = Some(e);
+                }
             }
         },
         sync,
@@ -66,7 +72,7 @@ fn time_update<B: Backend>(be: &B, sync: &dyn Fn(), algo: &str, t: usize, sample
     );
     match err {
         Some(e) => Err(e),
-        None => Ok(ms * 1e3),
+        None => Ok(ms * 1e3 / cycle as f64),
     }
 }
 

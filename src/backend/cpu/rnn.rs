@@ -94,10 +94,15 @@ fn run_steps<S>(
     task: impl Fn(usize, usize, &mut S) + Sync,
 ) {
     let n = plan.tasks();
+    // A thread's tasks `first..end` of the k-th step, in reverse every other step: what the
+    // last tasks of a step read (their weights) is then still in cache for the next step even
+    // when a thread's weights are more than its cache holds (5 modules: 2.5 MB a thread).
+    let serpentine =
+        |k: u64, first: usize, end: usize| (first..end).map(move |i| if k % 2 == 1 { first + end - 1 - i } else { i });
     if plan.threads == 1 {
         let mut sc = scratch();
-        for t in steps {
-            for i in 0..n {
+        for (k, t) in (0..).zip(steps) {
+            for i in serpentine(k, 0, n) {
                 task(t, i, &mut sc);
             }
         }
@@ -111,8 +116,8 @@ fn run_steps<S>(
     let (finished, failed) = (AtomicBool::new(false), AtomicBool::new(false));
     // thread w's tasks, then the others'
     let work = |k: u64, t: usize, w: usize, sc: &mut S| {
-        let first = w * n / plan.threads;
-        for i in (first..n).chain(0..first) {
+        let (first, end) = (w * n / plan.threads, (w + 1) * n / plan.threads);
+        for i in serpentine(k, first, end).chain(end..n).chain(0..first) {
             if claimed[i].compare_exchange(k - 1, k, Ordering::AcqRel, Ordering::Relaxed).is_ok() {
                 task(t, i, sc);
                 done.fetch_add(1, Ordering::Release);
