@@ -423,7 +423,10 @@ impl<B: Backend> Agent<B> {
             };
             let m = enc.rnn.modules;
             let dfeat = enc.dfeat.sub(0, &[m, t + 1, b, f]);
-            be.fill(&dfeat, 0.0);
+            // the heads see steps 0..T: the last step's summaries get no gradient
+            for md in 0..m {
+                be.fill(&dfeat.sub((md * (t + 1) + t) * b * f, &[b * f]), 0.0);
+            }
             if m == nq {
                 for k in 0..nq {
                     be.copy_cols(&dxq.sub(k * n * (f + ad), &[n, f + ad]), 0, &Self::rows(&dfeat, k, 0, t, b, f), 0, f);
@@ -436,7 +439,9 @@ impl<B: Backend> Agent<B> {
                     be.copy_cols(&dxq.sub(k * n * (f + ad), &[n, f + ad]), 0, &t1, 0, f);
                     let acc = Self::rows(&dfeat, 0, 0, t, b, f);
                     be.binary(Binary::Add, &t0, &t1, &acc);
-                    be.copy(&acc, &t0);
+                    if k + 1 < nq {
+                        be.copy(&acc, &t0);
+                    }
                 }
             }
             enc.ps.zero_grads(be);
@@ -538,8 +543,8 @@ impl<B: Backend> Agent<B> {
             );
             if let Some(enc) = self.actor_enc.as_mut() {
                 let full = enc.dfeat.sub(0, &[1, t + 1, b, f]);
-                be.fill(&full, 0.0);
                 be.copy(&dfeat.reshape(&[n * f]), &full.sub(0, &[n * f]));
+                be.fill(&full.sub(n * f, &[b * f]), 0.0);
                 enc.ps.zero_grads(be);
                 enc.rnn.backward(be, &enc.ps, &obs, t + 1, b, &enc.work, None, &full, None);
                 Self::adam(be, &mut enc.ps, enc_lr, cfg.grad_clip, &self.scratch);
