@@ -128,6 +128,7 @@ impl Mlp {
     /// The input gradient alone, in columns `cols` of the input: `dx = (∂out/∂x[:, cols])ᵀ·dout`
     /// (`[M, n, cols.len()]`), the same values as [`Mlp::backward`]'s `dx` in those columns. No
     /// parameter gradient is computed (the actor's step needs only ∂Q/∂a of the critics).
+    #[allow(clippy::too_many_arguments)]
     pub fn input_grad<B: Backend>(
         &self,
         be: &B,

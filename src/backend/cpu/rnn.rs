@@ -485,7 +485,7 @@ pub(super) fn backward<T: Scalar>(
             assert_eq!(db.len(), m * gh, "rnn bias gradient: {:?} for {s:?}", db.shape);
             let r = db.range();
             for (o, &v) in db.w()[r].iter_mut().zip(sums) {
-                *o = *o + T::from_f64(v);
+                *o += T::from_f64(v);
             }
         };
         add(db_ih, &sum_x);
