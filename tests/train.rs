@@ -82,13 +82,16 @@ fn td3_learns_pendulum() {
 
 #[test]
 fn rsac_with_a_small_lstm_beats_random_on_pendulum_p() {
-    // Positions only: the summarizer must infer the velocity. Measured (seed 0, LSTM 1x32, MLPs
-    // 64x64, CPU backend): best evaluation -548 by 11k steps, -356 by 13k; a random policy
-    // scores about -1250 (envs/tests/controllers.rs) and this run's untrained actor -1330.
+    // Positions only: the summarizer must infer the velocity. A random policy scores about
+    // -1250 (envs/tests/controllers.rs), this config's untrained actor -1330, and single
+    // 5-episode evaluations of a still-random actor reach -1030. Measured best evaluations
+    // (LSTM 1x32, MLPs 64x64, CPU backend, 2026-12-13 code): seed 0 -442 by 14k steps, seed 3
+    // -608 by 14k, seeds 1 and 2 -785 and -771 already by 12k; an earlier float order gave seed
+    // 0 -548 by 11k. So the bar, -800 within 15k steps, is clear of random and of the spread.
     let c = cfg(
         "rsac",
         "pendulum-p",
-        &["steps=12000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
+        &["steps=15000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
     );
     let b = best(&c);
     assert!(b >= -800.0, "RSAC on pendulum-p reached only {b} (random: about -1250)");
