@@ -459,7 +459,7 @@ impl<B: Backend> Agent<B> {
         }
 
         // 4. actor (TD3: every policy_delay updates)
-        let actor_step = train_actor && (rule != Rule::Td3 || self.updates % cfg.policy_delay.max(1) == 0);
+        let actor_step = train_actor && (rule != Rule::Td3 || self.updates.is_multiple_of(cfg.policy_delay.max(1)));
         if actor_step {
             let cur_in = Self::rows(&h_pi, 0, 0, t, b, f).reshape(&[1, n, f]);
             let out_t = self.actor.mlp.forward(be, &self.actor.ps, &cur_in, n, &self.actor.work);
@@ -578,7 +578,7 @@ impl<B: Backend> Agent<B> {
         }
 
         // 6. targets: every update (DDPG, SAC) or with the actor (TD3)
-        if rule != Rule::Td3 || self.updates % cfg.policy_delay.max(1) == 0 {
+        if rule != Rule::Td3 || self.updates.is_multiple_of(cfg.policy_delay.max(1)) {
             let rho = cfg.polyak as f32;
             for head in [&self.actor, &self.critic] {
                 if let Some(tg) = &head.targ {

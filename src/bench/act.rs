@@ -1,5 +1,5 @@
 //! `rocp-gpu bench act`: the cost of acting, one action of the paper's actor (RSAC: LSTM 2x256
-//! + MLP 256x256; SAC: the MLP alone) with its state carried, and one refresh of the acting
+//! and MLP 256x256; SAC: the MLP alone) with its state carried, and one refresh of the acting
 //! copy (an episode end), with the networks on the training backend or on the CPU backend.
 //! This is the measurement behind `acting_device = "auto"`.
 

@@ -47,7 +47,7 @@ impl ParamsBuilder {
     pub fn add(&mut self, name: impl Into<String>, shape: &[usize], init: impl FnMut() -> f64) -> &mut Self {
         let name = name.into();
         assert!(!self.entries.iter().any(|e| e.name == name), "duplicate parameter {name}");
-        while self.init.len() % 4 != 0 {
+        while !self.init.len().is_multiple_of(4) {
             self.init.push(0.0);
         }
         let n: usize = shape.iter().product();

@@ -376,7 +376,7 @@ fn run<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool, res
         bar.inc(1);
         ls.win_steps += 1;
         ls.step += 1;
-        if ls.step % cfg.eval_every == 0 || ls.step == cfg.steps {
+        if ls.step.is_multiple_of(cfg.eval_every) || ls.step == cfg.steps {
             agent.parameter_check(be)?;
             let (mean, min, max, len, succ) =
                 evaluate(be, &mut agent, eval_env.as_mut(), cfg.seed, ls.evals, cfg.eval_episodes, cfg.acting_device)?;

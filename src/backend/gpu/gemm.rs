@@ -60,7 +60,7 @@ fn reg_workgroup(m: usize) -> (u32, u32) {
 /// The vec4 register kernel for this layout, with the columns one invocation covers, or the
 /// strided scalar kernel when sizes, strides or offsets are not multiples of 4.
 fn vec4_layout(g: &GemmGeometry, a_off: usize, b_off: usize) -> (&'static str, usize) {
-    let q = |x: usize| x % 4 == 0;
+    let q = |x: usize| x.is_multiple_of(4);
     let [ars, acs, ams] = g.a_strides;
     let [brs, bcs, bms] = g.b_strides;
     if !(q(a_off) && q(b_off) && q(ams) && q(bms)) {
