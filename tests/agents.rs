@@ -397,12 +397,7 @@ fn acting_on_the_cpu_matches_acting_on_the_gpu() {
                 let b = on_cpu.act(&gpu, &mut agent, &obs, true);
                 assert_close(&format!("{id} round {round} step {step} action"), &b, &a, 1e-5);
             }
-            assert_close(
-                &format!("{id} memory"),
-                &on_cpu.memory(&gpu).concat_h(),
-                &on_gpu.memory(&gpu).concat_h(),
-                1e-5,
-            );
+            assert_close(&format!("{id} memory"), &flat(on_cpu.memory(&gpu)), &flat(on_gpu.memory(&gpu)), 1e-5);
             // new weights reach both copies at the refresh (an episode end)
             agent.update(&gpu, &batch).unwrap();
             on_gpu.refresh(&gpu, &agent);
@@ -414,12 +409,7 @@ fn acting_on_the_cpu_matches_acting_on_the_gpu() {
     assert!(matches!(Acting::new(&cpu, &agent, ActingDevice::Auto), Acting::Train(_)), "CPU training acts in place");
 }
 
-trait ConcatH {
-    fn concat_h(&self) -> Vec<f64>;
-}
-
-impl ConcatH for Vec<(Vec<f64>, Vec<f64>)> {
-    fn concat_h(&self) -> Vec<f64> {
-        self.iter().flat_map(|(h, c)| h.iter().chain(c).cloned()).collect()
-    }
+/// Every layer's (h, c) in one vector.
+fn flat(mem: Vec<(Vec<f64>, Vec<f64>)>) -> Vec<f64> {
+    mem.into_iter().flat_map(|(h, c)| h.into_iter().chain(c)).collect()
 }

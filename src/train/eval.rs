@@ -69,6 +69,7 @@ pub fn eval_checkpoint<B: Backend>(
     let mut policy = Acting::new(be, &agent, cfg.acting_device);
     let (mut returns, mut lengths, mut succ, mut has_succ) = (vec![], vec![], 0, false);
     let mut seq = 0u32;
+    let recording = writer.is_some();
     for ep in 0..episodes {
         let mut record = |t: usize,
                           obs: &[f64],
@@ -105,7 +106,8 @@ pub fn eval_checkpoint<B: Backend>(
             Ok(())
         };
         let seed = eval_seed(seed, u64::MAX, ep as u64);
-        let (ret, t, ok) = eval_episode(be, &mut agent, &mut policy, env.as_mut(), seed, &mut record)?;
+        let (ret, t, ok) =
+            eval_episode(be, &mut agent, &mut policy, env.as_mut(), seed, recording.then_some(&mut record))?;
         has_succ |= ok.is_some();
         succ += ok.unwrap_or(false) as usize;
         returns.push(ret);

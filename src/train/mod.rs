@@ -119,8 +119,9 @@ fn eval_seed(seed: u64, k: u64, j: u64) -> u64 {
 }
 
 /// One deterministic episode from `seed` (the policy's state reset first): return, length and
-/// whether it succeeded (None when the env has no success signal). `on_step(t, obs, state,
-/// action, step, policy, env)` sees each step with the env's state before it (recordings).
+/// whether it succeeded (None when the env has no success signal). A recorder `on_step(t, obs,
+/// state, action, step, policy, env)` sees each step with the env's state before it; without
+/// one, no state is read.
 pub(crate) type OnStep<'a, B> =
     dyn FnMut(usize, &[f64], Vec<f64>, &[f64], &rocp_envs::Step, &Acting<B>, &dyn rocp_envs::Env) -> Result<()> + 'a;
 
@@ -130,16 +131,18 @@ pub(crate) fn eval_episode<B: Backend>(
     policy: &mut Acting<B>,
     env: &mut dyn rocp_envs::Env,
     seed: u64,
-    on_step: &mut OnStep<'_, B>,
+    mut on_step: Option<&mut OnStep<'_, B>>,
 ) -> Result<(f64, usize, Option<bool>)> {
     let mut obs = env.reset(Some(seed));
     policy.reset(be, agent);
     let (mut ret, mut len, mut success) = (0.0, 0usize, None);
     loop {
-        let state = env.state();
+        let state = on_step.is_some().then(|| env.state());
         let a = policy.act(be, agent, &obs, true);
         let st = env.step(&a).map_err(|e| anyhow!("evaluation: {e}"))?;
-        on_step(len, &obs, state, &a, &st, policy, &*env)?;
+        if let (Some(f), Some(state)) = (on_step.as_mut(), state) {
+            f(len, &obs, state, &a, &st, policy, &*env)?;
+        }
         ret += st.reward;
         len += 1;
         if let Some(s) = st.info.success {
@@ -166,8 +169,7 @@ fn evaluate<B: Backend>(
     let mut policy = Acting::new(be, agent, acting);
     let (mut rets, mut lens, mut succ, mut has_succ) = (vec![], vec![], 0usize, false);
     for j in 0..episodes {
-        let (ret, len, ok) =
-            eval_episode(be, agent, &mut policy, env, eval_seed(seed, k, j as u64), &mut |_, _, _, _, _, _, _| Ok(()))?;
+        let (ret, len, ok) = eval_episode(be, agent, &mut policy, env, eval_seed(seed, k, j as u64), None)?;
         has_succ |= ok.is_some();
         succ += ok.unwrap_or(false) as usize;
         rets.push(ret);
