@@ -16,7 +16,9 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Train an agent (the paper's defaults for the algorithm and environment unless a config
-    /// file or --set says otherwise). Writes config.toml and progress.csv to --out.
+    /// file or --set says otherwise). Writes config.toml, metrics.mcap and checkpoints to
+    /// --out. Ctrl-C or SIGTERM finishes the step, checkpoints and exits with status 75 (a
+    /// second signal exits at once); a diverged seed makes the exit status 1.
     Train {
         /// ddpg, td3, sac, rdpg, rtd3, rsac, rsac-share
         #[arg(long)]
@@ -30,20 +32,26 @@ enum Command {
         /// total environment steps
         #[arg(long)]
         steps: Option<u64>,
-        #[arg(long)]
+        #[arg(long, conflicts_with = "seeds")]
         seed: Option<u64>,
+        /// several seeds in one process, every network of every seed batched: 0-4, 0,3,7
+        /// (one run directory per seed: OUT/seed-N)
+        #[arg(long, value_name = "LIST")]
+        seeds: Option<String>,
         /// auto, gpu, cpu or software
         #[arg(long)]
         device: Option<String>,
-        /// run directory (default runs/ENV/ALGO/seed-N)
+        /// run directory (default runs/ENV/ALGO/seed-N; with --seeds the folder of the seed
+        /// directories, default runs/ENV/ALGO)
         #[arg(long)]
         out: Option<std::path::PathBuf>,
         /// override a config key: --set key=value (repeatable)
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
         /// continue the run in this directory from its newest valid checkpoint (its
-        /// config.toml decides everything; other options are not allowed)
-        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["algo", "env", "config", "steps", "seed", "out", "sets"])]
+        /// config.toml decides everything; other options are not allowed). A seed folder of a
+        /// --seeds run, or the folder holding them, resumes all of its seeds together
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["algo", "env", "config", "steps", "seed", "seeds", "out", "sets"])]
         resume: Option<std::path::PathBuf>,
     },
     /// Run the deterministic actor of a run's newest valid checkpoint; optionally record every
@@ -182,19 +190,25 @@ enum BenchWhat {
     },
 }
 
+/// The exit status of a clean stop by a signal (EX_TEMPFAIL: resumable).
+const EXIT_STOPPED: u8 = 75;
+
+#[allow(clippy::too_many_arguments)]
 fn train(
     algo: Option<String>,
     env: Option<String>,
     config: Option<std::path::PathBuf>,
     steps: Option<u64>,
     seed: Option<u64>,
+    seeds: Option<String>,
     device: Option<String>,
     out: Option<std::path::PathBuf>,
     mut sets: Vec<String>,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<ExitCode> {
     for (k, v) in [
         ("steps", steps.map(|v| v.to_string())),
         ("seed", seed.map(|v| v.to_string())),
+        ("seeds", seeds.map(|v| format!("\"{v}\""))),
         ("device", device.map(|d| format!("\"{d}\""))),
     ] {
         if let Some(v) = v {
@@ -202,15 +216,36 @@ fn train(
         }
     }
     let cfg = rocp_gpu::train::Config::resolve(algo.as_deref(), env.as_deref(), config.as_deref(), &sets)?;
-    let out =
-        out.unwrap_or_else(|| std::path::PathBuf::from(format!("runs/{}/{}/seed-{}", cfg.env, cfg.algo, cfg.seed)));
+    let (seeds, dirs) = match &cfg.seeds {
+        Some(list) => {
+            let parent = out.unwrap_or_else(|| std::path::PathBuf::from(format!("runs/{}/{}", cfg.env, cfg.algo)));
+            let dirs = list.iter().map(|&s| parent.join(rocp_gpu::train::seed_dir_name(s))).collect();
+            (list.clone(), dirs)
+        }
+        None => {
+            let d = out.unwrap_or_else(|| {
+                std::path::PathBuf::from(format!("runs/{}/{}/seed-{}", cfg.env, cfg.algo, cfg.seed))
+            });
+            (vec![cfg.seed], vec![d])
+        }
+    };
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let outcome = on_device(
+    install_stop_handlers()?;
+    let outcomes = on_device(
         &cfg.device,
-        |be| rocp_gpu::train::train(be, &cfg, Some(&out), tty),
-        |be| rocp_gpu::train::train(be, &cfg, Some(&out), tty),
+        |be| rocp_gpu::train::train_seeds(be, &cfg, &seeds, Some(dirs.clone()), tty),
+        |be| rocp_gpu::train::train_seeds(be, &cfg, &seeds, Some(dirs.clone()), tty),
     )?;
-    report(&cfg, &outcome, &out);
+    Ok(report(&cfg, &outcomes))
+}
+
+/// SIGINT/SIGTERM set the training loop's stop flag; a second one exits at once (status 1).
+fn install_stop_handlers() -> anyhow::Result<()> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    for sig in [SIGINT, SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 1, rocp_gpu::train::STOP.clone())?;
+        signal_hook::flag::register(sig, rocp_gpu::train::STOP.clone())?;
+    }
     Ok(())
 }
 
@@ -236,37 +271,73 @@ fn on_device<T>(
     }
 }
 
-fn resume(dir: &std::path::Path, device: Option<String>) -> anyhow::Result<()> {
-    let cfg = rocp_gpu::train::Config::resolve(None, None, Some(&dir.join("config.toml")), &[])?;
+fn resume(dir: &std::path::Path, device: Option<String>) -> anyhow::Result<ExitCode> {
+    let cfg_path = if dir.join("config.toml").exists() {
+        dir.join("config.toml")
+    } else {
+        // the folder of a --seeds run: any seed's config names the device
+        std::fs::read_dir(dir)
+            .ok()
+            .and_then(|rd| rd.filter_map(|e| e.ok()).map(|e| e.path().join("config.toml")).find(|p| p.exists()))
+            .ok_or_else(|| anyhow::anyhow!("{}: not a run directory (no config.toml in it or its subfolders)", dir.display()))?
+    };
+    let cfg = rocp_gpu::train::Config::resolve(None, None, Some(&cfg_path), &[])?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dev = device.unwrap_or(cfg.device.clone());
-    let outcome =
+    install_stop_handlers()?;
+    let outcomes =
         on_device(&dev, |be| rocp_gpu::train::resume(be, dir, tty), |be| rocp_gpu::train::resume(be, dir, tty))?;
-    report(&cfg, &outcome, dir);
-    Ok(())
+    Ok(report(&cfg, &outcomes))
 }
 
-fn report(cfg: &rocp_gpu::train::Config, outcome: &rocp_gpu::train::Outcome, out: &std::path::Path) {
-    if let Some(r) = outcome.records.last() {
-        println!(
-            "{} on {}: {} steps, final eval return {:.2} (min {:.2}, max {:.2}), {:.1} s; records in {}",
-            cfg.algo,
-            cfg.env,
-            r.step,
-            r.eval_return_mean,
-            r.eval_return_min,
-            r.eval_return_max,
-            r.wall_s,
-            out.display()
-        );
+/// One line per seed; the exit status: 75 after a signal, 1 when a seed diverged.
+fn report(cfg: &rocp_gpu::train::Config, outcomes: &[rocp_gpu::train::Outcome]) -> ExitCode {
+    use rocp_gpu::train::SeedStatus;
+    let mut failed = Vec::new();
+    let mut stopped = false;
+    for o in outcomes {
+        let dir = o.out_dir.as_ref().map(|d| d.display().to_string()).unwrap_or_default();
+        match &o.status {
+            SeedStatus::Diverged(msg, ckpt) => {
+                let keep = ckpt.as_ref().map(|c| format!("; last good checkpoint {}", c.display())).unwrap_or_default();
+                println!("{} on {} seed {}: FAILED: {msg}{keep}", cfg.algo, cfg.env, o.seed);
+                failed.push(o.seed);
+            }
+            status => {
+                stopped |= *status == SeedStatus::Stopped;
+                if let Some(r) = o.records.last() {
+                    println!(
+                        "{} on {} seed {}: {} steps{}, final eval return {:.2} (min {:.2}, max {:.2}), {:.1} s; records in {dir}",
+                        cfg.algo,
+                        cfg.env,
+                        o.seed,
+                        r.step,
+                        if stopped { " (stopped)" } else { "" },
+                        r.eval_return_mean,
+                        r.eval_return_min,
+                        r.eval_return_max,
+                        r.wall_s,
+                    );
+                }
+            }
+        }
+    }
+    if !failed.is_empty() {
+        let list: Vec<String> = failed.iter().map(|s| s.to_string()).collect();
+        eprintln!("error: {} of {} seeds diverged: {}", failed.len(), outcomes.len(), list.join(", "));
+        ExitCode::FAILURE
+    } else if stopped {
+        ExitCode::from(EXIT_STOPPED)
+    } else {
+        ExitCode::SUCCESS
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Command::Train { resume: Some(dir), device, .. } => resume(&dir, device)?,
-        Command::Train { algo, env, config, steps, seed, device, out, sets, resume: None } => {
-            train(algo, env, config, steps, seed, device, out, sets)?
+        Command::Train { resume: Some(dir), device, .. } => return resume(&dir, device),
+        Command::Train { algo, env, config, steps, seed, seeds, device, out, sets, resume: None } => {
+            return train(algo, env, config, steps, seed, seeds, device, out, sets)
         }
         Command::Report { runs, out, budgets, memory_layer, episodes } => {
             let opts = rocp_gpu::report::Options {
@@ -345,7 +416,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         },
     }
-    Ok(())
+    Ok(ExitCode::SUCCESS)
 }
 
 fn parse_cell(s: &str) -> anyhow::Result<rocp_gpu::backend::Cell> {
@@ -360,7 +431,7 @@ fn parse_cell(s: &str) -> anyhow::Result<rocp_gpu::backend::Cell> {
 
 fn main() -> ExitCode {
     match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE

@@ -54,6 +54,34 @@ pub fn save_params<B: Backend>(be: &B, ps: &Params<B>, path: &Path) -> Result<()
     write_arrays(path, &[("values", f(&ps.values)), ("adam_m", f(&ps.m)), ("adam_v", f(&ps.v))], meta)
 }
 
+/// Group `g` of `groups` (one seed's networks) of a stacked set, in exactly the file a set of
+/// that group's layout writes with [`save_params`].
+pub fn save_params_group<B: Backend>(be: &B, ps: &Params<B>, g: usize, groups: usize, path: &Path) -> Result<()> {
+    let [values, m, v] = ps.group_to_host(be, g, groups);
+    let meta = BTreeMap::from([("adam_step".to_string(), ps.step.to_string())]);
+    write_arrays(path, &[("values", values), ("adam_m", m), ("adam_v", v)], meta)
+}
+
+/// Load what [`save_params_group`] (or [`save_params`] of a one-seed set) wrote into group `g`.
+pub fn load_params_group<B: Backend>(be: &B, ps: &mut Params<B>, g: usize, groups: usize, path: &Path) -> Result<()> {
+    let (arrays, meta) = read_arrays(path)?;
+    let (_, len) = ps.group_layout(groups);
+    let mut data: Vec<&Vec<f64>> = Vec::new();
+    for name in ["values", "adam_m", "adam_v"] {
+        let v = arrays.get(name).ok_or_else(|| anyhow!("{}: missing {name}", path.display()))?;
+        if v.len() != len {
+            bail!("{}: {name} has {} values, the network has {len} (different architecture?)", path.display(), v.len());
+        }
+        data.push(v);
+    }
+    ps.group_from_host(be, g, groups, [data[0], data[1], data[2]]);
+    ps.step = meta
+        .get("adam_step")
+        .and_then(|s| s.parse().ok())
+        .ok_or_else(|| anyhow!("{}: missing adam_step", path.display()))?;
+    Ok(())
+}
+
 pub fn load_params<B: Backend>(be: &B, ps: &mut Params<B>, path: &Path) -> Result<()> {
     let (arrays, meta) = read_arrays(path)?;
     for (name, t) in [("values", &ps.values), ("adam_m", &ps.m), ("adam_v", &ps.v)] {

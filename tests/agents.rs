@@ -172,7 +172,7 @@ fn sac_alpha_takes_one_adam_step_on_the_entropy_gap() {
     // ∂L/∂log α = E[−log π] − H̄ = entropy + |A|; Adam's first step is lr·g/(|g| + eps)
     let g = st.entropy.unwrap() + ad as f64;
     let want = -cfg.lr * g / (g.abs() + 1e-8);
-    assert!((agent.log_alpha - want).abs() < 1e-12, "log alpha {} vs {want}", agent.log_alpha);
+    assert!((agent.log_alpha[0] - want).abs() < 1e-12, "log alpha {} vs {want}", agent.log_alpha[0]);
     assert!((st.alpha.unwrap() - want.exp()).abs() < 1e-12);
     assert!((st.alpha_loss.unwrap() - 0.0).abs() < 1e-12, "α loss uses the pre-update log α = 0");
 }
@@ -386,8 +386,8 @@ fn acting_on_the_cpu_matches_acting_on_the_gpu() {
         let mut cfg = small(id);
         cfg.prev_action = id == "rsac";
         let mut agent = Agent::new(&gpu, cfg, od, ad, t, 2, rng.next_u64());
-        let mut on_gpu = Acting::new(&gpu, &agent, ActingDevice::Train);
-        let mut on_cpu = Acting::new(&gpu, &agent, ActingDevice::Auto);
+        let mut on_gpu = Acting::new(&gpu, &agent, 0, ActingDevice::Train);
+        let mut on_cpu = Acting::new(&gpu, &agent, 0, ActingDevice::Auto);
         assert!(matches!(on_gpu, Acting::Train(_)) && matches!(on_cpu, Acting::Host(..)), "auto acts on the CPU");
         let batch = episodes(&mut rng, t, 4, od, ad, 0.0);
         for round in 0..2 {
@@ -406,7 +406,7 @@ fn acting_on_the_cpu_matches_acting_on_the_gpu() {
     }
     let cpu = CpuBackend::<f32>::new();
     let agent = Agent::new(&cpu, small("rsac"), od, ad, t, 2, 1);
-    assert!(matches!(Acting::new(&cpu, &agent, ActingDevice::Auto), Acting::Train(_)), "CPU training acts in place");
+    assert!(matches!(Acting::new(&cpu, &agent, 0, ActingDevice::Auto), Acting::Train(_)), "CPU training acts in place");
 }
 
 /// Every layer's (h, c) in one vector.

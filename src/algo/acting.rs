@@ -29,8 +29,9 @@ pub enum Acting<B: Backend> {
 }
 
 impl<B: Backend> Acting<B> {
-    /// The current acting networks of `agent` (training on `be`), placed as `device` says.
-    pub fn new(be: &B, agent: &Agent<B>, device: ActingDevice) -> Self {
+    /// The current acting networks of seed `seed` of `agent` (training on `be`), placed as
+    /// `device` says.
+    pub fn new(be: &B, agent: &Agent<B>, seed: usize, device: ActingDevice) -> Self {
         let host = match device {
             ActingDevice::Auto => !be.is_cpu(),
             ActingDevice::Train => false,
@@ -38,10 +39,10 @@ impl<B: Backend> Acting<B> {
         };
         if host {
             let cpu = CpuBackend::<f32>::new();
-            let p = agent.policy_on(be, &cpu);
+            let p = agent.policy_on(be, &cpu, seed);
             Acting::Host(cpu, p)
         } else {
-            Acting::Train(agent.policy(be))
+            Acting::Train(agent.policy_of(be, seed))
         }
     }
 
@@ -57,6 +58,31 @@ impl<B: Backend> Acting<B> {
         match self {
             Acting::Train(p) => agent.act(be, p, obs, deterministic),
             Acting::Host(cpu, p) => agent.act(cpu, p, obs, deterministic),
+        }
+    }
+
+    /// Advance the state over `obs` as `act` did, `action` being what was taken
+    /// ([`Agent::observe`]).
+    pub fn observe(&mut self, be: &B, agent: &Agent<B>, obs: &[f64], action: &[f64]) {
+        match self {
+            Acting::Train(p) => agent.observe(be, p, obs, action),
+            Acting::Host(cpu, p) => agent.observe(cpu, p, obs, action),
+        }
+    }
+
+    /// Save the acting weights (checkpoints inside an episode).
+    pub fn save_weights(&self, be: &B, path: &std::path::Path) -> anyhow::Result<()> {
+        match self {
+            Acting::Train(p) => p.save_weights(be, path),
+            Acting::Host(cpu, p) => p.save_weights(cpu, path),
+        }
+    }
+
+    /// Restore what [`Acting::save_weights`] wrote.
+    pub fn load_weights(&self, be: &B, path: &std::path::Path) -> anyhow::Result<()> {
+        match self {
+            Acting::Train(p) => p.load_weights(be, path),
+            Acting::Host(cpu, p) => p.load_weights(cpu, path),
         }
     }
 

@@ -34,7 +34,7 @@ fn time_acting<B: Backend>(
 ) -> Result<Row> {
     let cfg = AgentConfig::paper(algo)?;
     let mut agent = Agent::new(be, cfg, OBS, ACT, 1, 1, 1);
-    let mut acting = Acting::new(be, &agent, device);
+    let mut acting = Acting::new(be, &agent, 0, device);
     let mut t = 0u64;
     let act_s = median_time(
         || {

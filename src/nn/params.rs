@@ -55,6 +55,26 @@ impl ParamsBuilder {
         self.init.extend(std::iter::repeat_with(init).take(n));
         self
     }
+    /// Stack builders of one layout along the module dimension (one builder per seed): entry
+    /// `e` of the result holds every part's modules of `e`, part after part, so module
+    /// `g·c + k` is module `k` of part `g`.
+    pub fn stack(parts: Vec<ParamsBuilder>) -> ParamsBuilder {
+        let mut out = ParamsBuilder::new();
+        for (i, e) in parts[0].entries.iter().enumerate() {
+            let mut data = Vec::with_capacity(e.len() * parts.len());
+            for p in &parts {
+                let pe = &p.entries[i];
+                assert!(pe.name == e.name && pe.shape == e.shape, "stacking parameter sets of different layouts");
+                data.extend_from_slice(&p.init[pe.offset..pe.offset + pe.len()]);
+            }
+            let mut shape = e.shape.clone();
+            shape[0] *= parts.len();
+            let mut it = data.into_iter();
+            out.add(e.name.clone(), &shape, || it.next().unwrap());
+        }
+        out
+    }
+
     pub fn build<B: Backend>(self, be: &B) -> Params<B> {
         let n = self.init.len().max(1);
         let mut host: Vec<B::Elem> = self.init.iter().map(|&x| B::Elem::from_f64(x)).collect();
@@ -134,6 +154,62 @@ impl<B: Backend> Params<B> {
         be.copy(&self.values, &p.values);
         p
     }
+    /// The layout of one of `groups` equal groups of modules (one seed's networks of a set
+    /// stacked with [`ParamsBuilder::stack`]): every entry with `shape[0] / groups` modules,
+    /// offsets as a builder lays them out; and the flat length.
+    pub fn group_layout(&self, groups: usize) -> (Vec<Entry>, usize) {
+        let mut off = 0usize;
+        let mut out = Vec::with_capacity(self.entries.len());
+        for e in &self.entries {
+            off = off.next_multiple_of(4);
+            assert!(e.shape[0].is_multiple_of(groups), "{}: {} modules in {groups} groups", e.name, e.shape[0]);
+            let mut shape = e.shape.clone();
+            shape[0] /= groups;
+            let le = Entry { name: e.name.clone(), offset: off, shape };
+            off += le.len();
+            out.push(le);
+        }
+        (out, off.max(1))
+    }
+
+    /// Group `g`'s part of a flat buffer of this set (values, gradients or a moment, on the
+    /// host), in the group layout (zeros in the alignment gaps).
+    pub fn group_slice(&self, all: &[f64], g: usize, groups: usize) -> Vec<f64> {
+        let (layout, len) = self.group_layout(groups);
+        let mut out = vec![0.0; len];
+        for (e, le) in self.entries.iter().zip(&layout) {
+            let per = le.len();
+            out[le.offset..le.offset + per].copy_from_slice(&all[e.offset + g * per..e.offset + (g + 1) * per]);
+        }
+        out
+    }
+
+    /// Group `g`'s values, Adam moments (group layout, f64).
+    pub fn group_to_host(&self, be: &B, g: usize, groups: usize) -> [Vec<f64>; 3] {
+        let f = |t: &B::Tensor| be.read(t).into_iter().map(|x| x.to_f64()).collect::<Vec<f64>>();
+        [&self.values, &self.m, &self.v].map(|t| self.group_slice(&f(t), g, groups))
+    }
+
+    /// Overwrite group `g`'s values and Adam moments with `data` (group layout).
+    pub fn group_from_host(&self, be: &B, g: usize, groups: usize, data: [&[f64]; 3]) {
+        let (layout, _) = self.group_layout(groups);
+        for (t, src) in [&self.values, &self.m, &self.v].into_iter().zip(data) {
+            for (e, le) in self.entries.iter().zip(&layout) {
+                let per = le.len();
+                let v: Vec<B::Elem> = src[le.offset..le.offset + per].iter().map(|&x| B::Elem::from_f64(x)).collect();
+                be.write(&t.sub(e.offset + g * per, &[per]), &v);
+            }
+        }
+    }
+
+    /// Copy group `g`'s values into `dst`, a set of the group layout on the same backend.
+    pub fn copy_group_into(&self, be: &B, g: usize, dst: &Params<B>) {
+        for (e, le) in self.entries.iter().zip(&dst.entries) {
+            let per = le.len();
+            be.copy(&self.values.sub(e.offset + g * per, &[per]), &dst.values.sub(le.offset, &[per]));
+        }
+    }
+
     /// Every parameter read back as f64, by name (full shape).
     pub fn to_host(&self, be: &B) -> BTreeMap<String, (Vec<usize>, Vec<f64>)> {
         let all: Vec<f64> = be.read(&self.values).into_iter().map(|x| x.to_f64()).collect();

@@ -214,26 +214,25 @@ impl TransitionBuffer {
 }
 
 impl EpisodeBuffer {
-    /// Save the stored episodes (the running one must be closed: checkpoints are taken at
-    /// episode boundaries).
+    /// Save the stored episodes and the running one (checkpoints may fall inside an episode).
     pub fn save(&self, path: &std::path::Path) -> anyhow::Result<()> {
-        anyhow::ensure!(self.open.is_none(), "episode buffer saved in the middle of an episode");
         let cat = |f: &dyn Fn(&Episode) -> &Vec<f32>| {
             self.episodes.iter().flat_map(|e| f(e).iter().map(|&x| x as f64)).collect::<Vec<f64>>()
         };
         let lens: Vec<f64> = self.episodes.iter().map(|e| e.len() as f64).collect();
         let meta = std::collections::BTreeMap::from([("next".to_string(), self.next.to_string())]);
-        crate::store::write_arrays(
-            path,
-            &[
-                ("lengths", lens),
-                ("obs", cat(&|e| &e.obs)),
-                ("act", cat(&|e| &e.act)),
-                ("rew", cat(&|e| &e.rew)),
-                ("done", cat(&|e| &e.done)),
-            ],
-            meta,
-        )
+        let mut arrays = vec![
+            ("lengths", lens),
+            ("obs", cat(&|e| &e.obs)),
+            ("act", cat(&|e| &e.act)),
+            ("rew", cat(&|e| &e.rew)),
+            ("done", cat(&|e| &e.done)),
+        ];
+        if let Some(o) = &self.open {
+            let f = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+            arrays.extend([("open_obs", f(&o.obs)), ("open_act", f(&o.act)), ("open_rew", f(&o.rew)), ("open_done", f(&o.done))]);
+        }
+        crate::store::write_arrays(path, &arrays, meta)
     }
 
     pub fn load(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
@@ -262,7 +261,18 @@ impl EpisodeBuffer {
             pr += l;
         }
         self.next = meta.get("next").and_then(|s| s.parse().ok()).unwrap_or(0);
-        self.open = None;
+        let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        self.open = match (a.get("open_obs"), a.get("open_act"), a.get("open_rew"), a.get("open_done")) {
+            (Some(o), Some(ac), Some(r), Some(d)) => {
+                anyhow::ensure!(
+                    o.len() == (r.len() + 1) * od && ac.len() == r.len() * ad && d.len() == r.len(),
+                    "{}: inconsistent open episode",
+                    path.display()
+                );
+                Some(Episode { obs: f(o), act: f(ac), rew: f(r), done: f(d) })
+            }
+            _ => None,
+        };
         Ok(())
     }
 }

@@ -10,8 +10,10 @@
 //! - `manifest.json`, written last: the FNV-1a hash of every file. A checkpoint without a
 //!   manifest, or whose files do not match it, is reported and skipped.
 //!
-//! Checkpoints are taken at episode boundaries (the first episode end after every
-//! `checkpoint_every` steps, and at the end), written to a temporary folder and renamed.
+//! Checkpoints are taken every `checkpoint_every` steps, at the end of the run and when a
+//! signal stops it, anywhere in an episode (state.json then holds the open episode's actions,
+//! replay.safetensors the open episode and, for recurrent agents, acting.safetensors the
+//! acting copy the episode runs with). They are written to a temporary folder and renamed.
 //! The two newest are kept.
 
 use std::collections::BTreeMap;
@@ -86,6 +88,26 @@ pub fn verify(ckpt: &Path) -> Result<u64> {
         }
     }
     Ok(m.step)
+}
+
+/// Every valid checkpoint of a run, oldest first, with its step; invalid ones are reported on
+/// stderr and skipped.
+pub fn valid_steps(run_dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let all = list(run_dir)?;
+    if all.is_empty() {
+        bail!("{}: no checkpoints to resume from", run_dir.display());
+    }
+    let mut out = Vec::new();
+    for c in all {
+        match verify(&c) {
+            Ok(step) => out.push((step, c)),
+            Err(e) => eprintln!("warning: skipping checkpoint: {e}"),
+        }
+    }
+    if out.is_empty() {
+        bail!("{}: every checkpoint is corrupt", run_dir.display());
+    }
+    Ok(out)
 }
 
 /// The newest valid checkpoint of a run; invalid newer ones are reported on stderr and skipped.

@@ -15,6 +15,9 @@ pub struct Config {
     /// environment id (`rocp-gpu envs`)
     pub env: String,
     pub seed: u64,
+    /// several seeds in one run (`--seeds 0-4`); each seed's own config.toml has `seed` only
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seeds: Option<Vec<u64>>,
     /// total environment steps
     pub steps: u64,
     /// auto gpu cpu software
@@ -74,6 +77,7 @@ impl Config {
             algo: algo_id.to_string(),
             env: env.to_string(),
             seed: 0,
+            seeds: None,
             steps: paper_steps(env),
             device: "auto".into(),
             acting_device: ActingDevice::Auto,
@@ -132,7 +136,8 @@ impl Config {
         let (algo, env) = (pick("algo", algo)?, pick("env", env)?);
         let base = Config::paper(&algo, &env)?;
         let mut table = toml::Table::try_from(&base)?;
-        let valid: Vec<String> = table.keys().cloned().collect();
+        let mut valid: Vec<String> = table.keys().cloned().collect();
+        valid.push("seeds".into());
         let check = |key: &str| -> Result<()> {
             if !valid.iter().any(|k| k == key) {
                 bail!("unknown config key '{key}'; valid keys: {}", valid.join(", "));
@@ -160,6 +165,11 @@ impl Config {
                 .unwrap_or_else(|| toml::Value::String(v.trim().to_string()));
             table.insert(k.to_string(), value);
         }
+        // seeds as a list or a range string ("0-4", "0,3,7")
+        if let Some(toml::Value::String(spec)) = table.get("seeds") {
+            let v = parse_seeds(spec)?;
+            table.insert("seeds".into(), toml::Value::Array(v.into_iter().map(|s| toml::Value::Integer(s as i64)).collect()));
+        }
         // optional keys set to "none" turn off
         for k in ["encoder_lr", "grad_clip"] {
             if table.get(k).and_then(|v| v.as_str()) == Some("none") {
@@ -174,6 +184,9 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<()> {
+        if let Some(seeds) = &self.seeds {
+            super::check_seeds(seeds).map_err(|e| anyhow!("config key 'seeds': {e}"))?;
+        }
         let pos = |name: &str, v: f64| {
             if v > 0.0 {
                 Ok(())
@@ -229,4 +242,27 @@ impl Config {
     pub fn to_toml(&self) -> String {
         toml::to_string(self).unwrap_or_default()
     }
+}
+
+/// Seeds as `0-4` (inclusive range), `0,3,7`, or a mix (`0-2,7`).
+pub fn parse_seeds(spec: &str) -> Result<Vec<u64>> {
+    let bad = |p: &str| anyhow!("seeds '{spec}': '{p}' is not a seed or a range like 0-4 (seeds are non-negative integers)");
+    let mut out = Vec::new();
+    for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (u64, u64) = (a.trim().parse().map_err(|_| bad(part))?, b.trim().parse().map_err(|_| bad(part))?);
+                if b < a {
+                    bail!("seeds '{spec}': the range {part} is empty");
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().map_err(|_| bad(part))?),
+        }
+    }
+    if out.is_empty() {
+        bail!("seeds '{spec}': no seeds");
+    }
+    super::check_seeds(&out)?;
+    Ok(out)
 }

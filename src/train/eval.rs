@@ -66,7 +66,7 @@ pub fn eval_checkpoint<B: Backend>(
         }
         None => None,
     };
-    let mut policy = Acting::new(be, &agent, cfg.acting_device);
+    let mut policy = Acting::new(be, &agent, 0, cfg.acting_device);
     let (mut returns, mut lengths, mut succ, mut has_succ) = (vec![], vec![], 0, false);
     let mut seq = 0u32;
     let recording = writer.is_some();

@@ -1,6 +1,9 @@
 //! The paper's training loop: random warm-up, then one update per environment step;
 //! every `eval_every` steps, `eval_episodes` deterministic episodes on a separate environment
-//! instance with its own seed stream, and one line of statistics.
+//! instance with its own seed stream, and one line of statistics. Several seeds run in one
+//! process in lockstep (`train --seeds`): one environment step of every seed, then one batched
+//! update of every seed; each seed keeps its own environments, replay, generators, schedule and
+//! run directory.
 
 pub mod checkpoint;
 pub mod config;
@@ -9,17 +12,17 @@ pub mod eval;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 pub use config::Config;
 
-use crate::algo::agent::UpdateStats;
+use crate::algo::agent::{SeedUpdate, UpdateStats};
 use crate::algo::{Acting, ActingDevice, Agent};
 use crate::backend::Backend;
 use crate::metrics::MetricsWriter;
 use crate::nn::HostRng;
-use crate::replay::{EpisodeBuffer, TransitionBuffer};
+use crate::replay::{Batch, EpisodeBuffer, TransitionBuffer};
 
 /// One evaluation window's statistics (the /eval, /update and /perf messages).
 #[derive(Clone, Debug, Default)]
@@ -102,11 +105,6 @@ enum Replay {
     Transitions(TransitionBuffer),
 }
 
-/// What a run ends with.
-pub struct Outcome {
-    pub records: Vec<Record>,
-    pub out_dir: Option<PathBuf>,
-}
 
 /// Seed of training episode `i` (every episode is reseeded, so a resumed run replays exactly).
 fn episode_seed(seed: u64, i: u64) -> u64 {
@@ -157,16 +155,18 @@ pub(crate) fn eval_episode<B: Backend>(
 
 /// Deterministic evaluation `k`: `episodes` episodes of the current actor; (mean, min, max
 /// return, mean length, success rate).
+#[allow(clippy::too_many_arguments)]
 fn evaluate<B: Backend>(
     be: &B,
     agent: &mut Agent<B>,
+    s: usize,
     env: &mut dyn rocp_envs::Env,
     seed: u64,
     k: u64,
     episodes: usize,
     acting: ActingDevice,
 ) -> Result<(f64, f64, f64, f64, Option<f64>)> {
-    let mut policy = Acting::new(be, agent, acting);
+    let mut policy = Acting::new(be, agent, s, acting);
     let (mut rets, mut lens, mut succ, mut has_succ) = (vec![], vec![], 0usize, false);
     for j in 0..episodes {
         let (ret, len, ok) = eval_episode(be, agent, &mut policy, env, eval_seed(seed, k, j as u64), None)?;
@@ -185,8 +185,9 @@ fn evaluate<B: Backend>(
     ))
 }
 
-/// The loop's own state at an episode boundary (what a checkpoint's state.json holds besides
-/// the agent and the replay buffer).
+/// The loop's own state for one seed (what a checkpoint's state.json holds besides the agent
+/// and the replay buffer). Checkpoints may fall inside an episode: the open episode's actions
+/// are kept so a resume replays the environment (episodes are reseeded, so this is exact).
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct LoopState {
     /// Environment steps taken.
@@ -204,6 +205,11 @@ struct LoopState {
     win_stats: Vec<UpdateStats>,
     win_steps: u64,
     win_update_s: f64,
+    /// The open episode: its return so far and the actions taken (empty at a boundary).
+    #[serde(default)]
+    ep_ret: f64,
+    #[serde(default)]
+    ep_actions: Vec<Vec<f64>>,
 }
 
 impl Replay {
@@ -221,6 +227,627 @@ impl Replay {
     }
 }
 
+/// Where one seed stands.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SeedStatus {
+    Running,
+    /// Reached its step budget.
+    Finished,
+    /// Stopped by a signal, with a checkpoint at the step it reached.
+    Stopped,
+    /// Stopped by a non-finite loss or parameter: the message, and the last good checkpoint.
+    Diverged(String, Option<PathBuf>),
+}
+
+/// What a run ends with, per seed.
+pub struct Outcome {
+    pub seed: u64,
+    pub records: Vec<Record>,
+    pub out_dir: Option<PathBuf>,
+    pub status: SeedStatus,
+}
+
+/// Set by SIGINT/SIGTERM (see `main.rs`): the loop finishes the current step, checkpoints every
+/// seed, flushes the metrics and returns with [`SeedStatus::Stopped`].
+pub static STOP: std::sync::LazyLock<std::sync::Arc<std::sync::atomic::AtomicBool>> =
+    std::sync::LazyLock::new(Default::default);
+
+fn stop_requested() -> bool {
+    STOP.load(std::sync::atomic::Ordering::SeqCst)
+}
+
+/// Name of a batched run's seed folder inside its parent.
+pub fn seed_dir_name(seed: u64) -> String {
+    format!("seed-{seed}")
+}
+
+/// The seed folders trained together with `dir` (its `batch.json`), else just `dir`.
+fn batch_members(dir: &Path) -> Vec<PathBuf> {
+    let listed = std::fs::read_to_string(dir.join("batch.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Vec<String>>(&t).ok());
+    match (listed, dir.parent()) {
+        (Some(names), Some(parent)) if names.len() > 1 => names.iter().map(|n| parent.join(n)).collect(),
+        _ => vec![dir.to_path_buf()],
+    }
+}
+
+/// Everything one seed owns: its environments, replay, generators, acting copy, loop
+/// counters and outputs.
+struct SeedRun<B: Backend> {
+    cfg: Config,
+    dir: Option<PathBuf>,
+    env: Box<dyn rocp_envs::Env>,
+    eval_env: Box<dyn rocp_envs::Env>,
+    replay: Replay,
+    replay_rng: HostRng,
+    warm_rng: HostRng,
+    policy: Acting<B>,
+    obs: Vec<f64>,
+    ls: LoopState,
+    metrics: Option<MetricsWriter>,
+    records: Vec<Record>,
+    status: SeedStatus,
+    /// The last episode ended at this step (the acting copy refreshes after the update).
+    episode_ended: bool,
+    win_start: Instant,
+}
+
+impl<B: Backend> SeedRun<B> {
+    fn new(be: &B, agent: &Agent<B>, s: usize, cfg: Config, dir: Option<PathBuf>) -> Result<Self> {
+        let env = rocp_envs::make(&cfg.env, cfg.seed).map_err(|e| anyhow!("{e}"))?;
+        let eval_env = rocp_envs::make(&cfg.env, cfg.seed ^ 0x5EED_E7A1_0000_0001).map_err(|e| anyhow!("{e}"))?;
+        let (od, ad) = (env.spec().obs_dim, env.spec().act_dim);
+        let replay = if agent.cfg.recurrent() {
+            Replay::Episodes(EpisodeBuffer::new(cfg.buffer_capacity, od, ad, cfg.episode_sampling))
+        } else {
+            Replay::Transitions(TransitionBuffer::new(cfg.buffer_capacity, od, ad))
+        };
+        let ls = LoopState {
+            replay_rng: HostRng::new(cfg.seed ^ 0xB0FF_E125).position(),
+            warm_rng: HostRng::new(cfg.seed ^ 0x0A11_D0FF).position(),
+            ..Default::default()
+        };
+        Ok(SeedRun {
+            replay_rng: HostRng::restore(ls.replay_rng.0, ls.replay_rng.1, ls.replay_rng.2),
+            warm_rng: HostRng::restore(ls.warm_rng.0, ls.warm_rng.1, ls.warm_rng.2),
+            policy: Acting::new(be, agent, s, cfg.acting_device),
+            obs: Vec::new(),
+            ls,
+            metrics: None,
+            records: Vec::new(),
+            status: SeedStatus::Running,
+            episode_ended: false,
+            win_start: Instant::now(),
+            cfg,
+            dir,
+            env,
+            eval_env,
+            replay,
+        })
+    }
+
+    fn running(&self) -> bool {
+        self.status == SeedStatus::Running
+    }
+
+    /// A new run's outputs: config.toml, metrics.mcap, and batch.json for batched seeds.
+    fn create_outputs(&mut self, be: &B, batch: &[String]) -> Result<()> {
+        let Some(dir) = &self.dir else { return Ok(()) };
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("config.toml"), self.cfg.to_toml())
+            .with_context(|| format!("writing {}", dir.join("config.toml").display()))?;
+        if batch.len() > 1 {
+            std::fs::write(dir.join("batch.json"), serde_json::to_string(batch)?)?;
+        }
+        self.metrics = Some(MetricsWriter::create(&dir.join("metrics.mcap"), run_metadata(be, &self.cfg))?);
+        Ok(())
+    }
+
+    /// Restore seed `s` from checkpoint `ckpt`: the agent's part, the replay, the counters;
+    /// then replay the open episode's actions through a freshly reseeded environment and the
+    /// acting copy, so the run continues exactly. Metrics logged after the checkpoint (by a
+    /// killed process) are dropped.
+    fn restore(&mut self, be: &B, agent: &mut Agent<B>, s: usize, ckpt: &Path, step: u64) -> Result<()> {
+        let dir = self.dir.clone().expect("resuming needs a run directory");
+        agent.load_seed(be, s, ckpt)?;
+        self.replay.load(&ckpt.join("replay.safetensors"))?;
+        self.ls = serde_json::from_str(&std::fs::read_to_string(ckpt.join("state.json"))?)
+            .with_context(|| format!("{}: malformed state.json", ckpt.display()))?;
+        anyhow::ensure!(self.ls.step == step, "{}: state.json disagrees with the manifest", ckpt.display());
+        self.replay_rng = HostRng::restore(self.ls.replay_rng.0, self.ls.replay_rng.1, self.ls.replay_rng.2);
+        self.warm_rng = HostRng::restore(self.ls.warm_rng.0, self.ls.warm_rng.1, self.ls.warm_rng.2);
+        self.policy = Acting::new(be, agent, s, self.cfg.acting_device);
+        let acting = ckpt.join("acting.safetensors");
+        if acting.exists() {
+            self.policy.load_weights(be, &acting)?;
+        }
+        self.obs = self.env.reset(Some(episode_seed(self.cfg.seed, self.ls.episodes)));
+        let first = self.ls.step - self.ls.ep_actions.len() as u64;
+        for (j, a) in self.ls.ep_actions.clone().iter().enumerate() {
+            if first + j as u64 >= self.cfg.warmup_steps {
+                self.policy.observe(be, agent, &self.obs, a);
+            }
+            let st = self.env.step(a).map_err(|e| anyhow!("{}: replaying the open episode: {e}", ckpt.display()))?;
+            self.obs = st.obs;
+        }
+        let path = dir.join("metrics.mcap");
+        let (old, _) = crate::metrics::read(&path).unwrap_or_default();
+        let mut m = MetricsWriter::create(&path, run_metadata(be, &self.cfg))?;
+        for msg in old.iter().filter(|m| m.get("step").map(|s| s as u64 <= step).unwrap_or(false)) {
+            let fields: Vec<(&str, Option<f64>)> = msg
+                .fields
+                .iter()
+                .filter(|(k, _)| *k != "step" && *k != "wall_s")
+                .map(|(k, v)| (k.as_str(), v.as_f64()))
+                .collect();
+            m.log(&msg.topic, msg.get("step").unwrap() as u64, msg.get("wall_s").unwrap_or(0.0), &fields)?;
+        }
+        m.flush()?;
+        eprintln!("resuming {} from {} (step {step})", dir.display(), ckpt.display());
+        self.metrics = Some(m);
+        Ok(())
+    }
+
+    /// Act (uniform random during warm-up), step the environment, store the transition; at an
+    /// episode end log it and reset with the next episode's seed.
+    fn act_and_store(&mut self, be: &B, agent: &mut Agent<B>, spec: &rocp_envs::EnvSpec, wall_s: f64) -> Result<()> {
+        let step = self.ls.step;
+        let a: Vec<f64> = if step < self.cfg.warmup_steps {
+            (0..spec.act_dim).map(|_| 2.0 * self.warm_rng.unit() - 1.0).collect()
+        } else {
+            self.policy.act(be, agent, &self.obs, false)
+        };
+        let st = self.env.step(&a).map_err(|e| anyhow!("seed {}, training step {step}: {e}", self.cfg.seed))?;
+        self.ls.ep_ret += if spec.id == "push-r-bump" { (st.reward > 0.0) as u8 as f64 } else { st.reward };
+        self.ls.ep_actions.push(a.clone());
+        let end = st.terminated || st.truncated;
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        let (o32, a32, n32) = (f32s(&self.obs), f32s(&a), f32s(&st.obs));
+        match &mut self.replay {
+            Replay::Episodes(r) => r.push(&o32, &a32, st.reward as f32, &n32, st.terminated, end),
+            Replay::Transitions(r) => r.push(&o32, &a32, st.reward as f32, &n32, st.terminated),
+        }
+        self.obs = st.obs;
+        self.episode_ended = end;
+        if end {
+            let len = self.ls.ep_actions.len() as f64;
+            if let Some(m) = self.metrics.as_mut() {
+                let fields = [("episodic_return", Some(self.ls.ep_ret)), ("episodic_length", Some(len))];
+                m.log("/train/episode", step + 1, wall_s, &fields)?;
+            }
+            self.ls.win_rets.push(self.ls.ep_ret);
+            self.ls.win_lens.push(len);
+            self.ls.ep_ret = 0.0;
+            self.ls.ep_actions.clear();
+            self.ls.episodes += 1;
+            self.obs = self.env.reset(Some(episode_seed(self.cfg.seed, self.ls.episodes)));
+        }
+        Ok(())
+    }
+
+    /// A replay batch, once there is something to sample.
+    fn sample(&mut self) -> Option<Batch> {
+        let bs = self.cfg.batch_size;
+        match &self.replay {
+            Replay::Episodes(r) if r.episodes() > 0 => Some(r.sample(bs, &mut self.replay_rng)),
+            Replay::Transitions(r) if !r.is_empty() => Some(r.sample(bs, &mut self.replay_rng)),
+            _ => None,
+        }
+    }
+
+    /// Stop this seed: a divergence, with the newest valid checkpoint it keeps.
+    fn diverge(&mut self, msg: String) {
+        let ckpt = self.dir.as_deref().and_then(|d| checkpoint::latest_valid(d).ok()).map(|(p, _)| p);
+        let keep = ckpt.as_ref().map(|p| format!("; last good checkpoint: {}", p.display())).unwrap_or_default();
+        eprintln!("seed {} stopped at step {}: {msg}{keep}", self.cfg.seed, self.ls.step);
+        if let Some(dir) = &self.dir {
+            let _ = std::fs::write(dir.join("failed.txt"), format!("step {}: {msg}\n", self.ls.step));
+        }
+        self.status = SeedStatus::Diverged(msg, ckpt);
+    }
+
+    /// Deterministic evaluation and one line of statistics: the /eval, /update and /perf
+    /// messages of the window that ends here.
+    fn evaluate_and_log(&mut self, be: &B, agent: &mut Agent<B>, s: usize, wall_s: f64) -> Result<Record> {
+        let cfg = &self.cfg;
+        let (mean, min, max, len, succ) = evaluate(
+            be,
+            agent,
+            s,
+            self.eval_env.as_mut(),
+            cfg.seed,
+            self.ls.evals,
+            cfg.eval_episodes,
+            cfg.acting_device,
+        )?;
+        self.ls.evals += 1;
+        let win = self.win_start.elapsed().as_secs_f64().max(1e-9);
+        let (stats, ls) = (&self.ls.win_stats, &self.ls);
+        let nu = stats.len();
+        let avg = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+        let rec = Record {
+            step: ls.step,
+            wall_s,
+            train_return: avg(&ls.win_rets),
+            train_length: avg(&ls.win_lens),
+            eval_return_mean: mean,
+            eval_return_min: min,
+            eval_return_max: max,
+            eval_length: len,
+            success_rate: succ,
+            updates: agent.updates,
+            qf1_values: mean_of(stats, |s| Some(s.qf1_values)),
+            qf2_values: mean_of(stats, |s| s.qf2_values),
+            qf_corr: mean_of(stats, |s| s.qf_corr),
+            qf1_loss: mean_of(stats, |s| Some(s.qf1_loss)),
+            qf2_loss: mean_of(stats, |s| s.qf2_loss),
+            actor_loss: mean_of(stats, |s| s.actor_loss),
+            alpha: mean_of(stats, |s| s.alpha),
+            alpha_loss: mean_of(stats, |s| s.alpha_loss),
+            entropy: mean_of(stats, |s| s.entropy),
+            env_steps_per_s: ls.win_steps as f64 / win,
+            updates_per_s: nu as f64 / win,
+            ms_per_update: (nu > 0).then(|| 1e3 * ls.win_update_s / nu as f64),
+        };
+        if let Some(m) = self.metrics.as_mut() {
+            log_record(m, &rec)?;
+            m.flush()?;
+        }
+        self.records.push(rec.clone());
+        let ls = &mut self.ls;
+        ls.win_rets.clear();
+        ls.win_lens.clear();
+        ls.win_stats.clear();
+        ls.win_update_s = 0.0;
+        ls.win_steps = 0;
+        self.win_start = Instant::now();
+        Ok(rec)
+    }
+
+    /// Write seed `s`'s checkpoint at the current step (anywhere in an episode).
+    fn checkpoint(&mut self, be: &B, agent: &Agent<B>, s: usize, wall_s: f64) -> Result<()> {
+        let Some(dir) = self.dir.clone() else { return Ok(()) };
+        self.ls.wall_s = wall_s;
+        self.ls.replay_rng = self.replay_rng.position();
+        self.ls.warm_rng = self.warm_rng.position();
+        let tmp = checkpoint::begin(&dir)?;
+        agent.save_seed(be, s, &tmp)?;
+        self.replay.save(&tmp.join("replay.safetensors"))?;
+        if !self.ls.ep_actions.is_empty() && agent.cfg.recurrent() {
+            // inside an episode the recurrent agents act with the copy taken at its start
+            self.policy.save_weights(be, &tmp.join("acting.safetensors"))?;
+        }
+        std::fs::write(tmp.join("state.json"), serde_json::to_string(&self.ls)?)
+            .with_context(|| format!("writing {}", tmp.join("state.json").display()))?;
+        checkpoint::commit(&dir, &tmp, self.ls.step)?;
+        Ok(())
+    }
+}
+
+/// Train with `cfg` on backend `be`. With `out`, the resolved config (`config.toml`), the
+/// metrics (`metrics.mcap`) and checkpoints are written there. `progress` shows a live bar. A
+/// divergence is an error (the last checkpoint stays).
+pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool) -> Result<Outcome> {
+    let mut v = train_seeds(be, cfg, &[cfg.seed], out.map(|o| vec![o.to_path_buf()]), progress)?;
+    one_seed(v.remove(0))
+}
+
+/// A one-seed outcome, a divergence as an error.
+fn one_seed(o: Outcome) -> Result<Outcome> {
+    match &o.status {
+        SeedStatus::Diverged(msg, _) => bail!("{msg}"),
+        _ => Ok(o),
+    }
+}
+
+/// Train the seeds `seeds` of `cfg` together in one agent (every network of every seed
+/// batched in the module dimension), each into its own run directory (`dirs`, one per seed) in
+/// the one-seed format. A seed that diverges stops; the others go on.
+pub fn train_seeds<B: Backend>(
+    be: &B,
+    cfg: &Config,
+    seeds: &[u64],
+    dirs: Option<Vec<PathBuf>>,
+    progress: bool,
+) -> Result<Vec<Outcome>> {
+    check_seeds(seeds)?;
+    let cfgs: Vec<Config> = seeds.iter().map(|&s| Config { seed: s, seeds: None, ..cfg.clone() }).collect();
+    let dirs = dirs.map(|d| d.into_iter().map(Some).collect()).unwrap_or_else(|| vec![None; seeds.len()]);
+    anyhow::ensure!(dirs.len() == seeds.len(), "one run directory per seed");
+    let (mut agent, mut runs) = prepare(be, cfgs, dirs)?;
+    let names: Vec<String> = runs
+        .iter()
+        .filter_map(|r| r.dir.as_ref().and_then(|d| d.file_name()).map(|n| n.to_string_lossy().to_string()))
+        .collect();
+    for r in &mut runs {
+        r.create_outputs(be, &names)?;
+        r.obs = r.env.reset(Some(episode_seed(r.cfg.seed, 0)));
+    }
+    run(be, &mut agent, &mut runs, progress)
+}
+
+/// Duplicates and empty seed lists are errors.
+pub fn check_seeds(seeds: &[u64]) -> Result<()> {
+    anyhow::ensure!(!seeds.is_empty(), "no seeds given");
+    let mut sorted = seeds.to_vec();
+    sorted.sort();
+    if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+        bail!("seed {} is given twice: every seed of a run must differ", w[0]);
+    }
+    Ok(())
+}
+
+/// Continue the run in `run_dir` from its newest valid checkpoint, to its configured `steps`.
+/// A seed folder of a batched run resumes all of its seeds together; so does the folder that
+/// holds them. Metrics logged after that checkpoint (by a killed process) are dropped and
+/// logged again.
+pub fn resume<B: Backend>(be: &B, run_dir: &Path, progress: bool) -> Result<Vec<Outcome>> {
+    let mut groups: Vec<Vec<PathBuf>> = Vec::new();
+    if run_dir.join("config.toml").exists() {
+        groups.push(batch_members(run_dir));
+    } else {
+        // the parent of batched seed folders: every seed folder, grouped by batch
+        let mut subs: Vec<PathBuf> = std::fs::read_dir(run_dir)
+            .with_context(|| format!("{}: not a run directory", run_dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join("config.toml").exists())
+            .collect();
+        subs.sort();
+        if subs.is_empty() {
+            bail!("{}: not a run directory (no config.toml in it or in its subfolders)", run_dir.display());
+        }
+        for d in subs {
+            if !groups.iter().flatten().any(|g| *g == d) {
+                groups.push(batch_members(&d));
+            }
+        }
+    }
+    let mut all = Vec::new();
+    for dirs in groups {
+        all.extend(resume_group(be, &dirs, progress)?);
+    }
+    Ok(all)
+}
+
+/// Resume seed folders trained together: each from its checkpoint at the newest step that all
+/// of them have (diverged seeds, marked by `failed.txt`, stay stopped).
+fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: bool) -> Result<Vec<Outcome>> {
+    let mut cfgs = Vec::new();
+    let mut live_dirs = Vec::new();
+    let mut failed = Vec::new();
+    for d in dirs {
+        let cfg = Config::resolve(None, None, Some(&d.join("config.toml")), &[])
+            .with_context(|| format!("{}: not a run directory", d.display()))?;
+        if d.join("failed.txt").exists() {
+            let why = std::fs::read_to_string(d.join("failed.txt")).unwrap_or_default();
+            eprintln!("{}: seed {} diverged earlier ({}); not resumed", d.display(), cfg.seed, why.trim());
+            failed.push(Outcome {
+                seed: cfg.seed,
+                records: vec![],
+                out_dir: Some(d.clone()),
+                status: SeedStatus::Diverged(why.trim().to_string(), None),
+            });
+            continue;
+        }
+        cfgs.push(cfg);
+        live_dirs.push(d.clone());
+    }
+    if cfgs.is_empty() {
+        return Ok(failed);
+    }
+    let base = Config { seed: 0, ..cfgs[0].clone() };
+    for (c, d) in cfgs.iter().zip(&live_dirs) {
+        anyhow::ensure!(
+            Config { seed: 0, ..c.clone() } == base,
+            "{}: its config differs from {} beyond the seed; they cannot resume together",
+            d.display(),
+            live_dirs[0].display()
+        );
+    }
+    // the newest checkpoint step every seed has
+    let mut per_seed = Vec::new();
+    for d in &live_dirs {
+        per_seed.push(checkpoint::valid_steps(d)?);
+    }
+    let common = per_seed[0]
+        .iter()
+        .rev()
+        .find(|(s, _)| per_seed.iter().all(|v| v.iter().any(|(t, _)| t == s)))
+        .map(|(s, _)| *s)
+        .ok_or_else(|| anyhow!("{}: its seeds have no checkpoint step in common", live_dirs[0].display()))?;
+    let (mut agent, mut runs) = prepare(be, cfgs, live_dirs.iter().cloned().map(Some).collect())?;
+    for (s, r) in runs.iter_mut().enumerate() {
+        let ckpt = per_seed[s].iter().find(|(t, _)| *t == common).unwrap().1.clone();
+        r.restore(be, &mut agent, s, &ckpt, common)?;
+    }
+    let mut out = run(be, &mut agent, &mut runs, progress)?;
+    out.extend(failed);
+    Ok(out)
+}
+
+/// The batched agent of `cfgs` (one config per seed) and each seed's state.
+fn prepare<B: Backend>(be: &B, cfgs: Vec<Config>, dirs: Vec<Option<PathBuf>>) -> Result<(Agent<B>, Vec<SeedRun<B>>)> {
+    let acfg = cfgs[0].agent()?;
+    if cfgs.len() > 1 && acfg.grad_clip.is_some() {
+        bail!("grad_clip clips one norm per network and cannot be batched over seeds yet: train the seeds one at a time, or --set grad_clip=none");
+    }
+    let spec = rocp_envs::spec_of(&cfgs[0].env).map_err(|e| anyhow!("{e}"))?.clone();
+    let t_max = if acfg.recurrent() { spec.max_steps } else { 1 };
+    let agent_seeds: Vec<u64> = cfgs.iter().map(|c| c.seed.wrapping_mul(0x9E37_79B9).wrapping_add(17)).collect();
+    let agent = Agent::new_seeds(be, acfg, spec.obs_dim, spec.act_dim, t_max, cfgs[0].batch_size, &agent_seeds);
+    let mut runs = Vec::new();
+    for (s, (cfg, dir)) in cfgs.into_iter().zip(dirs).enumerate() {
+        runs.push(SeedRun::new(be, &agent, s, cfg, dir)?);
+    }
+    Ok((agent, runs))
+}
+
+/// The paper's protocol over every seed in lockstep: act, store, update, evaluate, checkpoint.
+fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progress: bool) -> Result<Vec<Outcome>> {
+    let cfg = runs[0].cfg.clone();
+    let spec = runs[0].env.spec().clone();
+    let recurrent = agent.cfg.recurrent();
+    let mut step = runs[0].ls.step;
+    let start = Instant::now() - std::time::Duration::from_secs_f64(runs[0].ls.wall_s);
+    let bar = progress_bar(progress, cfg.steps, step);
+    if progress {
+        eprintln!("acting on: {}", runs[0].policy.describe(be));
+    }
+    let every = cfg.checkpoint_every.max(1);
+    let fault = fault_injection();
+    while step < cfg.steps && runs.iter().any(|r| r.running()) {
+        // act and store
+        let wall = start.elapsed().as_secs_f64();
+        for r in runs.iter_mut().filter(|r| r.running()) {
+            r.act_and_store(be, agent, &spec, wall)?;
+        }
+        // one update of every seed
+        if step >= cfg.warmup_steps {
+            let batches: Vec<Option<Batch>> =
+                runs.iter_mut().map(|r| if r.running() { r.sample() } else { None }).collect();
+            let t0 = Instant::now();
+            let results = agent.update_seeds(be, &batches.iter().map(Option::as_ref).collect::<Vec<_>>(), true);
+            let dt = t0.elapsed().as_secs_f64();
+            for (r, res) in runs.iter_mut().zip(results) {
+                match res {
+                    SeedUpdate::Stats(st) => {
+                        r.ls.win_stats.push(st);
+                        r.ls.win_update_s += dt;
+                    }
+                    SeedUpdate::Diverged(msg) => r.diverge(msg),
+                    SeedUpdate::Skipped => {}
+                }
+            }
+        }
+        if let Some((seed, at)) = fault.filter(|&(_, at)| at == step) {
+            if let Some(s) = runs.iter().position(|r| r.cfg.seed == seed) {
+                eprintln!("ROCP_FAULT: poisoning seed {seed}'s critic after step {at}");
+                agent.poison_seed(be, s);
+            }
+        }
+        // MLP agents act with the current weights; recurrent agents with a copy refreshed at
+        // episode ends (the reference's acting copy, fixed within an episode). The refresh
+        // follows this step's update, so a checkpoint holds the acting weights.
+        for r in runs.iter_mut().filter(|r| r.running()) {
+            if r.episode_ended || !recurrent {
+                r.policy.refresh(be, agent);
+            }
+            r.ls.win_steps += 1;
+            r.ls.step += 1;
+        }
+        step += 1;
+        bar.inc(1);
+        // evaluate
+        if step.is_multiple_of(cfg.eval_every) || step == cfg.steps {
+            let bad = agent.parameter_check_seeds(be);
+            let wall = start.elapsed().as_secs_f64();
+            let several = runs.len() > 1;
+            for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
+                if let Some(msg) = &bad[s] {
+                    r.diverge(msg.clone());
+                    continue;
+                }
+                let rec = r.evaluate_and_log(be, agent, s, wall)?;
+                if progress {
+                    bar.println(format_record(&rec, several.then_some(r.cfg.seed)));
+                }
+            }
+            bar.set_message(eval_message(runs));
+        }
+        // checkpoint: every `checkpoint_every` steps, at the end, and on a stop signal
+        let stop = stop_requested();
+        if step.is_multiple_of(every) || step == cfg.steps || stop {
+            let wall = start.elapsed().as_secs_f64();
+            for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
+                r.checkpoint(be, agent, s, wall)?;
+            }
+        }
+        if stop {
+            bar.finish_and_clear();
+            for r in runs.iter_mut().filter(|r| r.running()) {
+                r.status = SeedStatus::Stopped;
+                if let Some(dir) = &r.dir {
+                    eprintln!("stopped at step {step}: checkpoint and metrics in {}", dir.display());
+                }
+            }
+            if let Some(dir) = runs.iter().find_map(|r| r.dir.as_ref()) {
+                let target = if runs.len() > 1 { dir.parent().unwrap_or(dir) } else { dir };
+                eprintln!("resume with: rocp-gpu train --resume {}", target.display());
+            }
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    let mut out = Vec::new();
+    for r in runs.iter_mut() {
+        if r.running() {
+            r.status = SeedStatus::Finished;
+        }
+        if let Some(m) = r.metrics.take() {
+            m.finish()?;
+        }
+        out.push(Outcome {
+            seed: r.cfg.seed,
+            records: std::mem::take(&mut r.records),
+            out_dir: r.dir.clone(),
+            status: r.status.clone(),
+        });
+    }
+    Ok(out)
+}
+
+/// `ROCP_FAULT=SEED@STEP`: make that seed's critic non-finite after that step (tests of the
+/// divergence handling; README "Environment variables").
+fn fault_injection() -> Option<(u64, u64)> {
+    let v = std::env::var("ROCP_FAULT").ok()?;
+    let (s, t) = v.split_once('@')?;
+    Some((s.trim().parse().ok()?, t.trim().parse().ok()?))
+}
+
+fn progress_bar(show: bool, steps: u64, at: u64) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let b = indicatif::ProgressBar::new(steps);
+    b.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    b.set_position(at);
+    b
+}
+
+/// The bar's message: the latest evaluation return of every seed.
+fn eval_message<B: Backend>(runs: &[SeedRun<B>]) -> String {
+    let one = |r: &SeedRun<B>| match (&r.status, r.records.last()) {
+        (SeedStatus::Diverged(..), _) => "diverged".to_string(),
+        (_, Some(rec)) => format!("{:.1}", rec.eval_return_mean),
+        (_, None) => "-".to_string(),
+    };
+    if runs.len() == 1 {
+        format!("eval {}", one(&runs[0]))
+    } else {
+        let v: Vec<String> = runs.iter().map(|r| format!("s{} {}", r.cfg.seed, one(r))).collect();
+        format!("eval {}", v.join(" | "))
+    }
+}
+
+fn format_record(rec: &Record, seed: Option<u64>) -> String {
+    format!(
+        "{}step {:>8}  eval {:>9.2} [{:.1}, {:.1}]  train {:>9}  q1 {:>8}  {:.0} steps/s  {} ms/update",
+        seed.map(|s| format!("seed {s:<3} ")).unwrap_or_default(),
+        rec.step,
+        rec.eval_return_mean,
+        rec.eval_return_min,
+        rec.eval_return_max,
+        rec.train_return.map(|r| format!("{r:.2}")).unwrap_or("-".into()),
+        rec.qf1_values.map(|q| format!("{q:.2}")).unwrap_or("-".into()),
+        rec.env_steps_per_s,
+        rec.ms_per_update.map(|m| format!("{m:.2}")).unwrap_or("-".into())
+    )
+}
+
 fn run_metadata<B: Backend>(be: &B, cfg: &Config) -> std::collections::BTreeMap<String, String> {
     [
         ("config", cfg.to_toml()),
@@ -236,227 +863,3 @@ fn run_metadata<B: Backend>(be: &B, cfg: &Config) -> std::collections::BTreeMap<
     .collect()
 }
 
-/// Train with `cfg` on backend `be`. With `out`, the resolved config (`config.toml`), the
-/// metrics (`metrics.mcap`) and checkpoints are written there. `progress` shows a live bar.
-pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool) -> Result<Outcome> {
-    run(be, cfg, out, progress, false)
-}
-
-/// Continue the run in `run_dir` from its newest valid checkpoint, to its configured `steps`.
-/// Metrics logged after that checkpoint (by a killed process) are dropped and logged again.
-pub fn resume<B: Backend>(be: &B, run_dir: &Path, progress: bool) -> Result<Outcome> {
-    let cfg = Config::resolve(None, None, Some(&run_dir.join("config.toml")), &[])?;
-    run(be, &cfg, Some(run_dir), progress, true)
-}
-
-fn run<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool, resuming: bool) -> Result<Outcome> {
-    let acfg = cfg.agent()?;
-    let mut env = rocp_envs::make(&cfg.env, cfg.seed).map_err(|e| anyhow!("{e}"))?;
-    let mut eval_env = rocp_envs::make(&cfg.env, cfg.seed ^ 0x5EED_E7A1_0000_0001).map_err(|e| anyhow!("{e}"))?;
-    let spec = env.spec().clone();
-    let (od, ad) = (spec.obs_dim, spec.act_dim);
-    let recurrent = acfg.recurrent();
-    let t_max = if recurrent { spec.max_steps } else { 1 };
-    let mut agent =
-        Agent::new(be, acfg, od, ad, t_max, cfg.batch_size, cfg.seed.wrapping_mul(0x9E37_79B9).wrapping_add(17));
-    let mut replay = if recurrent {
-        Replay::Episodes(EpisodeBuffer::new(cfg.buffer_capacity, od, ad, cfg.episode_sampling))
-    } else {
-        Replay::Transitions(TransitionBuffer::new(cfg.buffer_capacity, od, ad))
-    };
-    let mut ls = LoopState {
-        replay_rng: HostRng::new(cfg.seed ^ 0xB0FF_E125).position(),
-        warm_rng: HostRng::new(cfg.seed ^ 0x0A11_D0FF).position(),
-        ..Default::default()
-    };
-    let mut metrics = None;
-    if let Some(dir) = out {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let path = dir.join("metrics.mcap");
-        if resuming {
-            let (ckpt, step) = checkpoint::latest_valid(dir)?;
-            agent.load(be, &ckpt)?;
-            replay.load(&ckpt.join("replay.safetensors"))?;
-            ls = serde_json::from_str(&std::fs::read_to_string(ckpt.join("state.json"))?)
-                .with_context(|| format!("{}: malformed state.json", ckpt.display()))?;
-            anyhow::ensure!(ls.step == step, "{}: state.json disagrees with the manifest", ckpt.display());
-            // keep the metrics logged up to the checkpoint, drop what a killed run logged after it
-            let (old, _) = crate::metrics::read(&path).unwrap_or_default();
-            let mut m = MetricsWriter::create(&path, run_metadata(be, cfg))?;
-            for msg in old.iter().filter(|m| m.get("step").map(|s| s as u64 <= step).unwrap_or(false)) {
-                let fields: Vec<(&str, Option<f64>)> = msg
-                    .fields
-                    .iter()
-                    .filter(|(k, _)| *k != "step" && *k != "wall_s")
-                    .map(|(k, v)| (k.as_str(), v.as_f64()))
-                    .collect();
-                m.log(&msg.topic, msg.get("step").unwrap() as u64, msg.get("wall_s").unwrap_or(0.0), &fields)?;
-            }
-            m.flush()?;
-            eprintln!("resuming {} from {} (step {step})", dir.display(), ckpt.display());
-            metrics = Some(m);
-        } else {
-            std::fs::write(dir.join("config.toml"), cfg.to_toml())?;
-            metrics = Some(MetricsWriter::create(&path, run_metadata(be, cfg))?);
-        }
-    }
-    let mut rng = HostRng::restore(ls.replay_rng.0, ls.replay_rng.1, ls.replay_rng.2);
-    let mut warm_rng = HostRng::restore(ls.warm_rng.0, ls.warm_rng.1, ls.warm_rng.2);
-    let bar = if progress {
-        let b = indicatif::ProgressBar::new(cfg.steps);
-        b.set_style(
-            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b.set_position(ls.step);
-        b
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-
-    let mut policy = Acting::new(be, &agent, cfg.acting_device);
-    if progress {
-        eprintln!("acting on: {}", policy.describe(be));
-    }
-    let mut obs = env.reset(Some(episode_seed(cfg.seed, ls.episodes)));
-    let (mut ep_ret, mut ep_len) = (0.0, 0usize);
-    let mut records = Vec::new();
-    let start = Instant::now() - std::time::Duration::from_secs_f64(ls.wall_s);
-    let mut win_start = Instant::now();
-    let mut next_checkpoint = (ls.step / cfg.checkpoint_every.max(1) + 1) * cfg.checkpoint_every.max(1);
-    while ls.step < cfg.steps {
-        let step = ls.step;
-        let a: Vec<f64> = if step < cfg.warmup_steps {
-            (0..ad).map(|_| 2.0 * warm_rng.unit() - 1.0).collect()
-        } else {
-            policy.act(be, &mut agent, &obs, false)
-        };
-        let st = env.step(&a).map_err(|e| anyhow!("training step {step}: {e}"))?;
-        ep_ret += if spec.id == "push-r-bump" { (st.reward > 0.0) as u8 as f64 } else { st.reward };
-        ep_len += 1;
-        let end = st.terminated || st.truncated;
-        let (o32, a32, n32): (Vec<f32>, Vec<f32>, Vec<f32>) = (
-            obs.iter().map(|&x| x as f32).collect(),
-            a.iter().map(|&x| x as f32).collect(),
-            st.obs.iter().map(|&x| x as f32).collect(),
-        );
-        match &mut replay {
-            Replay::Episodes(r) => r.push(&o32, &a32, st.reward as f32, &n32, st.terminated, end),
-            Replay::Transitions(r) => r.push(&o32, &a32, st.reward as f32, &n32, st.terminated),
-        }
-        obs = st.obs;
-        if end {
-            if let Some(m) = metrics.as_mut() {
-                let fields = [("episodic_return", Some(ep_ret)), ("episodic_length", Some(ep_len as f64))];
-                m.log("/train/episode", step + 1, start.elapsed().as_secs_f64(), &fields)?;
-            }
-            ls.win_rets.push(ep_ret);
-            ls.win_lens.push(ep_len as f64);
-            ep_ret = 0.0;
-            ep_len = 0;
-            ls.episodes += 1;
-            obs = env.reset(Some(episode_seed(cfg.seed, ls.episodes)));
-        }
-        if step >= cfg.warmup_steps {
-            let batch = match &replay {
-                Replay::Episodes(r) if r.episodes() > 0 => Some(r.sample(cfg.batch_size, &mut rng)),
-                Replay::Transitions(r) if !r.is_empty() => Some(r.sample(cfg.batch_size, &mut rng)),
-                _ => None,
-            };
-            if let Some(batch) = batch {
-                let t0 = Instant::now();
-                ls.win_stats.push(agent.update(be, &batch)?);
-                ls.win_update_s += t0.elapsed().as_secs_f64();
-            }
-        }
-        // MLP agents act with the current weights; recurrent agents with a copy refreshed at
-        // episode ends (the reference's acting copy, fixed within an episode). The refresh
-        // follows this step's update, so a checkpoint at an episode end holds the acting weights.
-        if end || !recurrent {
-            policy.refresh(be, &agent);
-        }
-        bar.inc(1);
-        ls.win_steps += 1;
-        ls.step += 1;
-        if ls.step.is_multiple_of(cfg.eval_every) || ls.step == cfg.steps {
-            agent.parameter_check(be)?;
-            let (mean, min, max, len, succ) =
-                evaluate(be, &mut agent, eval_env.as_mut(), cfg.seed, ls.evals, cfg.eval_episodes, cfg.acting_device)?;
-            ls.evals += 1;
-            let win = win_start.elapsed().as_secs_f64().max(1e-9);
-            let stats = &ls.win_stats;
-            let nu = stats.len();
-            let rec = Record {
-                step: ls.step,
-                wall_s: start.elapsed().as_secs_f64(),
-                train_return: (!ls.win_rets.is_empty())
-                    .then(|| ls.win_rets.iter().sum::<f64>() / ls.win_rets.len() as f64),
-                train_length: (!ls.win_lens.is_empty())
-                    .then(|| ls.win_lens.iter().sum::<f64>() / ls.win_lens.len() as f64),
-                eval_return_mean: mean,
-                eval_return_min: min,
-                eval_return_max: max,
-                eval_length: len,
-                success_rate: succ,
-                updates: agent.updates,
-                qf1_values: mean_of(stats, |s| Some(s.qf1_values)),
-                qf2_values: mean_of(stats, |s| s.qf2_values),
-                qf_corr: mean_of(stats, |s| s.qf_corr),
-                qf1_loss: mean_of(stats, |s| Some(s.qf1_loss)),
-                qf2_loss: mean_of(stats, |s| s.qf2_loss),
-                actor_loss: mean_of(stats, |s| s.actor_loss),
-                alpha: mean_of(stats, |s| s.alpha),
-                alpha_loss: mean_of(stats, |s| s.alpha_loss),
-                entropy: mean_of(stats, |s| s.entropy),
-                env_steps_per_s: ls.win_steps as f64 / win,
-                updates_per_s: nu as f64 / win,
-                ms_per_update: (nu > 0).then(|| 1e3 * ls.win_update_s / nu as f64),
-            };
-            bar.set_message(format!("eval {mean:.1}"));
-            if progress {
-                bar.println(format!(
-                    "step {:>8}  eval {:>9.2} [{:.1}, {:.1}]  train {:>9}  q1 {:>8}  {:.0} steps/s  {} ms/update",
-                    rec.step,
-                    mean,
-                    min,
-                    max,
-                    rec.train_return.map(|r| format!("{r:.2}")).unwrap_or("-".into()),
-                    rec.qf1_values.map(|q| format!("{q:.2}")).unwrap_or("-".into()),
-                    rec.env_steps_per_s,
-                    rec.ms_per_update.map(|m| format!("{m:.2}")).unwrap_or("-".into())
-                ));
-            }
-            if let Some(m) = metrics.as_mut() {
-                log_record(m, &rec)?;
-                m.flush()?;
-            }
-            records.push(rec);
-            ls.win_rets.clear();
-            ls.win_lens.clear();
-            ls.win_stats.clear();
-            ls.win_update_s = 0.0;
-            ls.win_steps = 0;
-            win_start = Instant::now();
-        }
-        // checkpoints at episode boundaries, so no environment state needs saving
-        let at_boundary = ep_len == 0;
-        if let Some(dir) = out.filter(|_| at_boundary && (ls.step >= next_checkpoint || ls.step == cfg.steps)) {
-            ls.wall_s = start.elapsed().as_secs_f64();
-            ls.replay_rng = rng.position();
-            ls.warm_rng = warm_rng.position();
-            let tmp = checkpoint::begin(dir)?;
-            agent.save(be, &tmp)?;
-            replay.save(&tmp.join("replay.safetensors"))?;
-            std::fs::write(tmp.join("state.json"), serde_json::to_string(&ls)?)?;
-            checkpoint::commit(dir, &tmp, ls.step)?;
-            while next_checkpoint <= ls.step {
-                next_checkpoint += cfg.checkpoint_every.max(1);
-            }
-        }
-    }
-    bar.finish_and_clear();
-    if let Some(m) = metrics {
-        m.finish()?;
-    }
-    Ok(Outcome { records, out_dir: out.map(Path::to_path_buf) })
-}
