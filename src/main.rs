@@ -164,6 +164,12 @@ enum BenchWhat {
         /// Skip the CPU backend.
         #[arg(long)]
         no_cpu: bool,
+        /// Also time N seeds batched in one agent against one seed (side by side)
+        #[arg(long, default_value_t = 1)]
+        seeds: usize,
+        /// Network sizes: paper (LSTM 2x256, MLPs 256x256) or small (LSTM 1x32, MLPs 64x64)
+        #[arg(long, default_value = "paper")]
+        size: String,
     },
     /// Acting: one action of the paper's RSAC and SAC actors and one refresh of the acting copy,
     /// training on each backend, with the actor there or on the CPU (what `acting_device = auto`
@@ -405,8 +411,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 let cells = cells.iter().map(|c| parse_cell(c)).collect::<anyhow::Result<Vec<_>>>()?;
                 print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only)?));
             }
-            BenchWhat::Update { samples, algos, software, no_cpu } => {
-                print!("{}", bench::update::table(&bench::update::run(samples.max(1), &algos, software, !no_cpu)?));
+            BenchWhat::Update { samples, algos, software, no_cpu, seeds, size } => {
+                let size: bench::update::Size = size.parse()?;
+                let rows = bench::update::run(samples.max(1), &algos, software, !no_cpu, size, seeds)?;
+                print!("{}", bench::update::table(&rows, size));
             }
             BenchWhat::Act { samples } => print!("{}", bench::act::table(&bench::act::run(samples.max(1))?)),
             BenchWhat::Envs { seconds } => print!("{}", rocp_envs::bench_table(&rocp_envs::bench_envs(seconds))),

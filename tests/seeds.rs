@@ -71,7 +71,17 @@ fn assert_same_content(a: &Path, b: &Path, what: &str) {
     }
 }
 
-/// Every checkpoint's tensor files, byte for byte (state.json differs in its wall time).
+/// Every tensor and metadata entry of a safetensors file, values as bit patterns (the file's
+/// bytes may differ: safetensors writes its metadata map in hash order).
+fn tensors(p: &Path) -> Vec<(String, Vec<u64>)> {
+    let (arrays, meta) = rocp_gpu::store::read_arrays(p).unwrap();
+    let mut v: Vec<(String, Vec<u64>)> =
+        arrays.into_iter().map(|(k, a)| (k, a.iter().map(|x| x.to_bits()).collect())).collect();
+    v.extend(meta.into_iter().map(|(k, m)| (format!("meta {k}={m}"), vec![])));
+    v
+}
+
+/// Every checkpoint's tensor files, bit for bit (state.json differs in its wall time).
 fn assert_same_checkpoints(a: &Path, b: &Path, what: &str) {
     let list = |d: &Path| {
         let mut v: Vec<PathBuf> =
@@ -87,7 +97,7 @@ fn assert_same_checkpoints(a: &Path, b: &Path, what: &str) {
             let p = e.unwrap().path();
             if p.extension().is_some_and(|x| x == "safetensors") {
                 let other = cb.join(p.file_name().unwrap());
-                assert!(std::fs::read(&p).unwrap() == std::fs::read(&other).unwrap(), "{what}: {} differs", other.display());
+                assert!(tensors(&p) == tensors(&other), "{what}: {} differs", other.display());
                 n += 1;
             }
         }

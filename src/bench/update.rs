@@ -1,5 +1,8 @@
 //! `rocp-gpu bench update`: one gradient update of every agent at the paper's size (B=10
 //! episodes of T=200 steps, LSTM 2x256, MLPs 256x256; MLP agents: 100 transitions), medians.
+//! With `--seeds N`, also N seeds batched in one agent against one seed, timed side by side
+//! (on wgpu with the dispatches and submissions per update). `--size small` uses the CI
+//! learning test's networks (LSTM 1x32, MLPs 64x64).
 
 use anyhow::Result;
 
@@ -29,7 +32,35 @@ pub struct Row {
     pub algo: String,
     pub t: usize,
     pub backend: String,
+    /// Seeds batched in the agent.
+    pub seeds: usize,
+    /// Median ms per update of all seeds together.
     pub ms: f64,
+    /// One seed's ms per update, measured in the same run (for the batching ratio).
+    pub single_ms: Option<f64>,
+    /// wgpu: dispatches and submissions per update.
+    pub dispatches: Option<f64>,
+    pub submits: Option<f64>,
+}
+
+/// Network sizes of the benchmark.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Size {
+    /// LSTM 2x256, MLPs 256x256.
+    Paper,
+    /// The CI learning test's: LSTM 1x32, MLPs 64x64.
+    Small,
+}
+
+impl std::str::FromStr for Size {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Size> {
+        match s {
+            "paper" => Ok(Size::Paper),
+            "small" => Ok(Size::Small),
+            o => anyhow::bail!("unknown size '{o}'; valid: paper, small"),
+        }
+    }
 }
 
 /// A full batch of random episodes (every episode `t` steps long), obs 3, act 1 (pendulum-p-like).
@@ -50,19 +81,34 @@ fn batch(t: usize, b: usize, od: usize, ad: usize, seed: u64) -> Batch {
 /// Median ms per update. Each timed call runs one full cycle of updates (TD3: `policy_delay`
 /// of them, one with the actor's step), so the median is the average update, not the shorter
 /// critic-only one.
-fn time_update<B: Backend>(be: &B, sync: &dyn Fn(), algo: &str, t: usize, samples: usize) -> Result<f64> {
-    let cfg = AgentConfig::paper(algo)?;
+fn time_update<B: Backend>(
+    be: &B,
+    sync: &dyn Fn(),
+    algo: &str,
+    t: usize,
+    size: Size,
+    seeds: usize,
+    samples: usize,
+) -> Result<f64> {
+    let mut cfg = AgentConfig::paper(algo)?;
+    if size == Size::Small {
+        (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 32, vec![64, 64]);
+    }
     let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 };
     let (od, ad) = (3, 1);
     let (t, b) = if cfg.recurrent() { (t, 10) } else { (1, 100) };
-    let mut agent = Agent::new(be, cfg, od, ad, t, b, 1);
-    let bt = batch(t, b, od, ad, 2);
+    let agent_seeds: Vec<u64> = (0..seeds as u64).map(|s| s + 1).collect();
+    let mut agent = Agent::new_seeds(be, cfg, od, ad, t, b, &agent_seeds);
+    let bts: Vec<Batch> = (0..seeds as u64).map(|s| batch(t, b, od, ad, 2 + s)).collect();
+    let refs: Vec<Option<&Batch>> = bts.iter().map(Some).collect();
     let mut err = None;
     let ms = median_time(
         || {
             for _ in 0..cycle {
-                if let Err(e) = agent.update(be, &bt) {
-                    err = Some(e);
+                for r in agent.update_seeds(be, &refs, true) {
+                    if let crate::algo::agent::SeedUpdate::Diverged(m) = r {
+                        err = Some(m);
+                    }
                 }
             }
         },
@@ -71,15 +117,26 @@ fn time_update<B: Backend>(be: &B, sync: &dyn Fn(), algo: &str, t: usize, sample
         1.0,
     );
     match err {
-        Some(e) => Err(e),
+        Some(e) => anyhow::bail!(e),
         None => Ok(ms * 1e3 / cycle as f64),
     }
+}
+
+/// Dispatches and submissions of one update cycle on wgpu, per update.
+fn count_update(g: &GpuBackend, algo: &str, t: usize, size: Size, seeds: usize) -> Result<(f64, f64)> {
+    let (d0, s0) = (g.dispatch_count(), g.submit_count());
+    time_update(g, &|| g.sync(), algo, t, size, seeds, 1)?;
+    // time_update ran one warm-up and one timed cycle (median_time with one sample)
+    let cfg = AgentConfig::paper(algo)?;
+    let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 } as f64;
+    let calls = 2.0 * cycle;
+    Ok(((g.dispatch_count() - d0) as f64 / calls, (g.submit_count() - s0) as f64 / calls))
 }
 
 /// `algos` (default: all) at T=200 (and RSAC at T=50) on the CPU backend and, when
 /// `wgpu_kinds` allows, on wgpu adapters (`software` includes lavapipe, which is very slow at
 /// this size).
-pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool) -> Result<Vec<Row>> {
+pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool, size: Size, seeds: usize) -> Result<Vec<Row>> {
     let list: Vec<String> =
         if algos.is_empty() { ALGOS.iter().map(|s| s.to_string()).collect() } else { algos.to_vec() };
     let mut cases: Vec<(String, usize)> = list.iter().map(|a| (a.clone(), 200)).collect();
@@ -93,56 +150,100 @@ pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool) -> Resul
         .collect();
     let mut rows = Vec::new();
     let cpu_be = CpuBackend::<f32>::new();
+    let seeds = seeds.max(1);
     for (algo, t) in cases {
         if cpu {
+            let single = time_update(&cpu_be, &|| {}, &algo, t, size, 1, samples)?;
             rows.push(Row {
                 algo: algo.clone(),
                 t,
                 backend: cpu_be.describe(),
-                ms: time_update(&cpu_be, &|| {}, &algo, t, samples)?,
+                seeds: 1,
+                ms: single,
+                single_ms: None,
+                dispatches: None,
+                submits: None,
             });
+            if seeds > 1 {
+                let ms = time_update(&cpu_be, &|| {}, &algo, t, size, seeds, samples)?;
+                rows.push(Row {
+                    algo: algo.clone(),
+                    t,
+                    backend: cpu_be.describe(),
+                    seeds,
+                    ms,
+                    single_ms: Some(single),
+                    dispatches: None,
+                    submits: None,
+                });
+            }
         }
         for g in &gpus {
-            let ms = time_update(g, &|| g.sync(), &algo, t, samples)?;
-            rows.push(Row {
-                algo: algo.clone(),
-                t,
-                backend: format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend),
-                ms,
-            });
+            let name = format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend);
+            let mut single = None;
+            for n in if seeds > 1 { vec![1, seeds] } else { vec![1] } {
+                let ms = time_update(g, &|| g.sync(), &algo, t, size, n, samples)?;
+                let (d, s) = count_update(g, &algo, t, size, n)?;
+                rows.push(Row {
+                    algo: algo.clone(),
+                    t,
+                    backend: name.clone(),
+                    seeds: n,
+                    ms,
+                    single_ms: single,
+                    dispatches: Some(d),
+                    submits: Some(s),
+                });
+                single = Some(ms);
+            }
         }
     }
     Ok(rows)
 }
 
-pub fn table(rows: &[Row]) -> String {
-    let mut s =
-        String::from("B=10 episodes x T steps (MLP agents: 100 transitions), LSTM 2x256, MLP 256x256; medians\n");
+pub fn table(rows: &[Row], size: Size) -> String {
+    let nets = match size {
+        Size::Paper => "LSTM 2x256, MLP 256x256",
+        Size::Small => "LSTM 1x32, MLP 64x64",
+    };
+    let mut s = format!("B=10 episodes x T steps (MLP agents: 100 transitions), {nets}; medians\n");
     s += &format!(
-        "| {:<10} | {:>4} | {:<50} | {:>10} | {:>12} | {:>9} |\n",
-        "algo", "T", "backend", "ms/update", "PyTorch ms", "vs PyTorch"
+        "| {:<10} | {:>4} | {:<44} | {:>5} | {:>10} | {:>8} | {:>18} | {:>10} | {:>7} | {:>10} |\n",
+        "algo", "T", "backend", "seeds", "ms/update", "ms/seed", "vs seeds one by one", "dispatches", "submits", "PyTorch ms"
     );
     s += &format!(
-        "|{}|{}|{}|{}|{}|{}|\n",
+        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
         "-".repeat(12),
         "-".repeat(6),
-        "-".repeat(52),
+        "-".repeat(46),
+        "-".repeat(7),
         "-".repeat(12),
-        "-".repeat(14),
-        "-".repeat(11)
+        "-".repeat(10),
+        "-".repeat(20),
+        "-".repeat(12),
+        "-".repeat(9),
+        "-".repeat(12)
     );
     for r in rows {
         let t = if r.algo.starts_with('r') { r.t.to_string() } else { "1".into() };
-        let pt = pytorch_ms(&r.algo, r.t);
+        // figures recorded on another machine (issue 5's 2-core Xeon): shown, never divided
+        let pt = if size == Size::Paper && r.seeds == 1 { pytorch_ms(&r.algo, r.t) } else { None };
+        let opt = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$}")).unwrap_or("-".into());
         s += &format!(
-            "| {:<10} | {:>4} | {:<50} | {:>10.1} | {:>12} | {:>9} |\n",
+            "| {:<10} | {:>4} | {:<44} | {:>5} | {:>10.1} | {:>8.1} | {:>18} | {:>10} | {:>7} | {:>10} |\n",
             r.algo,
             t,
             r.backend,
+            r.seeds,
             r.ms,
-            pt.map(|p| format!("{p:.0}")).unwrap_or("-".into()),
-            pt.map(|p| format!("{:.2}x", p / r.ms)).unwrap_or("-".into())
+            r.ms / r.seeds as f64,
+            r.single_ms.map(|one| format!("{:.2}x", r.ms / (one * r.seeds as f64))).unwrap_or("-".into()),
+            opt(r.dispatches, 0),
+            opt(r.submits, 1),
+            pt.map(|p| format!("{p:.0} (rec.)")).unwrap_or("-".into()),
         );
     }
+    s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here. PyTorch figures are\n";
+    s += "recorded ones from another machine (2-core Xeon, issue 5), not measured here: no ratio is computed from them.\n";
     s
 }
