@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use common::*;
 use rocp_gpu::algo::{Agent, AgentConfig};
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::backend::Backend;
+use rocp_gpu::backend::{Backend, Scalar};
 use rocp_gpu::replay::Batch;
 
 type Be = CpuBackend<f64>;
@@ -412,4 +412,73 @@ fn acting_on_the_cpu_matches_acting_on_the_gpu() {
 /// Every layer's (h, c) in one vector.
 fn flat(mem: Vec<(Vec<f64>, Vec<f64>)>) -> Vec<f64> {
     mem.into_iter().flat_map(|(h, c)| h.into_iter().chain(c)).collect()
+}
+
+/// Several seeds in one agent (every network in the module dimension) against one agent per
+/// seed, each seed with its own batch (different padding): the same parameters after a few
+/// updates on the f64 CPU backend (to rounding of the padded rows) and on wgpu (to the parity
+/// tolerance), and on wgpu the same number of dispatches per update for 3 seeds as for one.
+#[test]
+fn batched_seeds_match_one_agent_per_seed() {
+    let gpu = test_gpu();
+    let cpu = CpuBackend::<f64>::new();
+    let mut rng = Rng::fresh("batched seeds");
+    let (od, ad, t) = (3, 1, 6);
+    let seeds = [11u64, 22, 33];
+    for id in ["rsac", "rsac-share", "rtd3", "rdpg", "td3", "sac", "ddpg"] {
+        let cfg = small(id);
+        let rec = cfg.recurrent();
+        let (tm, bm) = if rec { (t, 2) } else { (1, 16) };
+        // seed s's episodes are padded from step 2 + s on (different lengths per seed)
+        let batches: Vec<Vec<Batch>> = (0..3)
+            .map(|_| {
+                (0..3)
+                    .map(|s| if rec { episodes(&mut rng, t, 2 + s, od, ad, 0.0) } else { transitions(&mut rng, bm, od, ad) })
+                    .collect()
+            })
+            .collect();
+        fn check<B: Backend>(
+            be: &B,
+            cfg: &AgentConfig,
+            dims: (usize, usize, usize, usize),
+            seeds: &[u64],
+            batches: &[Vec<Batch>],
+            tol: f64,
+            counts: Option<&dyn Fn() -> u64>,
+        ) {
+            let (od, ad, tm, bm) = dims;
+            let mut batched = Agent::new_seeds(be, cfg.clone(), od, ad, tm, bm, seeds);
+            let mut singles: Vec<Agent<B>> =
+                seeds.iter().map(|&s| Agent::new(be, cfg.clone(), od, ad, tm, bm, s)).collect();
+            let (mut per_batched, mut per_single) = (0, 0);
+            for round in batches {
+                let d0 = counts.map(|c| c()).unwrap_or(0);
+                let refs: Vec<Option<&Batch>> = round.iter().map(Some).collect();
+                for r in batched.update_seeds(be, &refs, true) {
+                    assert!(matches!(r, rocp_gpu::algo::agent::SeedUpdate::Stats(_)), "{r:?}");
+                }
+                let d1 = counts.map(|c| c()).unwrap_or(0);
+                for (a, bt) in singles.iter_mut().zip(round) {
+                    a.update(be, bt).unwrap();
+                }
+                let d2 = counts.map(|c| c()).unwrap_or(0);
+                (per_batched, per_single) = (d1 - d0, (d2 - d1) / seeds.len() as u64);
+            }
+            if counts.is_some() {
+                assert_eq!(per_batched, per_single, "{:?}/{:?}: dispatches per update, 3 seeds vs 1", cfg.rule, cfg.encoder);
+            }
+            for (s, one) in singles.iter().enumerate() {
+                for ((role, ps), (_, ps1)) in batched.params().into_iter().zip(one.params()) {
+                    let all: Vec<f64> = be.read(&ps.values).into_iter().map(|x| x.to_f64()).collect();
+                    let mine = ps.group_slice(&all, s, seeds.len());
+                    let want: Vec<f64> = be.read(&ps1.values).into_iter().map(|x| x.to_f64()).collect();
+                    assert_close(&format!("{:?} seed {s} {role}", cfg.encoder), &mine, &want, tol);
+                }
+                assert!((batched.log_alpha[s] - one.log_alpha[0]).abs() <= tol * one.log_alpha[0].abs().max(1.0));
+            }
+        }
+        let dims = (od, ad, tm, bm);
+        check(&cpu, &cfg, dims, &seeds, &batches, 1e-12, None);
+        check(&gpu, &cfg, dims, &seeds, &batches, 1e-4, Some(&|| gpu.dispatch_count()));
+    }
 }

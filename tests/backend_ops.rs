@@ -276,6 +276,43 @@ fn cols_case<B: Backend>(be: &B, rows: usize, ca: usize, cb: usize, seed: u64) -
     vec![down(be, &cat), down(be, &back), down(be, &g)]
 }
 
+/// `copy_blocks` between sub-views (offsets inside their buffers), a copy and a fill. The
+/// destination starts with random values (the gaps between blocks keep them), so an element
+/// a backend misses or writes twice shows up as a difference.
+fn blocks_case<B: Backend>(be: &B, b: rocp_gpu::backend::Blocks, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = Rng::seeded(seed);
+    let (sn, dn) = (b.extent(&b.src_strides), b.extent(&b.dst_strides));
+    let src_buf = up(be, &rng.vec(sn + 5), &[sn + 5]);
+    let dst_buf = up(be, &rng.vec(dn + 3), &[dn + 3]);
+    let src = src_buf.sub(5, &[sn]);
+    let dst = dst_buf.sub(3, &[dn]);
+    be.copy_blocks(Some(&src), &dst, &b);
+    let copied = down(be, &dst_buf);
+    let filled_buf = up(be, &rng.vec(dn + 3), &[dn + 3]);
+    be.copy_blocks(None, &filled_buf.sub(3, &[dn]), &rocp_gpu::backend::Blocks { value: -2.5, ..b });
+    vec![copied, down(be, &filled_buf)]
+}
+
+#[test]
+fn copy_blocks_match() {
+    use rocp_gpu::backend::Blocks;
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("blocks");
+    let cases = [
+        Blocks::rows(1, 1, 1, 1),
+        Blocks::rows(5, 7, 9, 7),
+        Blocks::rows(3, 260, 270, 300),
+        // critic inputs: [seed, critic, row, col] with a shared (stride 0) critic dimension
+        Blocks { dims: [3, 2, 17, 5], src_strides: [100, 0, 5], dst_strides: [2 * 17 * 8, 17 * 8, 8], value: 0.0 },
+        Blocks { dims: [2, 3, 4, 1], src_strides: [13, 4, 1], dst_strides: [1, 2, 6], value: 0.0 },
+        Blocks { dims: [1, 1, 300, 257], src_strides: [0, 0, 257], dst_strides: [0, 0, 260], value: 0.0 },
+    ];
+    for b in cases {
+        let seed = rng.next_u64();
+        parity!(format!("copy_blocks {b:?}"), 1e-7, gpus, blocks_case, b, seed);
+    }
+}
+
 #[test]
 fn concat_slice_gather_match() {
     let gpus = gpu_variants();

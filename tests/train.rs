@@ -14,15 +14,28 @@ fn cfg(algo: &str, env: &str, sets: &[&str]) -> Config {
 
 #[test]
 fn every_paper_config_resolves() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
-    let mut n = 0;
-    for env_dir in std::fs::read_dir(&dir).unwrap() {
-        for f in std::fs::read_dir(env_dir.unwrap().path()).unwrap() {
-            let p = f.unwrap().path();
-            let c = Config::resolve(None, None, Some(&p), &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-            assert_eq!(p.parent().unwrap().file_name().unwrap().to_str().unwrap(), c.env, "{}", p.display());
-            n += 1;
+    // configs/ENV/ALGO.toml (the paper's experiments) and configs/SET/ENV/ALGO.toml (fidelity,
+    // quick start): every file resolves, and its folder names its env
+    fn walk(d: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else if p.extension().is_some_and(|x| x == "toml") {
+                out.push(p);
+            }
         }
+    }
+    let mut files = Vec::new();
+    walk(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs"), &mut files);
+    let mut n = 0;
+    for p in &files {
+        let c = Config::resolve(None, None, Some(p), &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        let folder = p.parent().unwrap().file_name().unwrap().to_str().unwrap();
+        if folder != "quickstart" {
+            assert_eq!(folder, c.env, "{}", p.display());
+        }
+        n += 1;
     }
     assert!(n >= 90, "expected one config per paper experiment, found {n}");
 }

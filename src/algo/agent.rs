@@ -25,7 +25,7 @@ use std::path::Path;
 use anyhow::{bail, Result};
 
 use super::{AgentConfig, Encoder, Rule};
-use crate::backend::{Act, Backend, Binary, Scalar, TensorView};
+use crate::backend::{Act, Backend, Binary, Blocks, Scalar, TensorView};
 use crate::nn::{HostRng, Mlp, MlpWork, Params, ParamsBuilder, Rnn, RnnState, RnnWork};
 use crate::replay::Batch;
 
@@ -161,7 +161,7 @@ pub struct Agent<B: Backend> {
     dxq: B::Tensor,
     dout: B::Tensor,
     dfeat_head: B::Tensor,
-    /// Current / next rows of every seed's summaries, contiguous (several seeds only).
+    /// Current / next rows of every seed's summaries, contiguous.
     cur: B::Tensor,
     next: B::Tensor,
     tmp: [B::Tensor; 2],
@@ -341,9 +341,9 @@ impl<B: Backend> Agent<B> {
             dxq: z(ns * nq * rows * fa),
             dout: z(ns * rows * actor_out),
             dfeat_head: z(ns * rows * feat),
-            cur: z(if ns > 1 { ns * rows * feat } else { 1 }),
-            next: z(if ns > 1 { ns * rows * feat } else { 1 }),
-            tmp: [z(rows * feat), z(rows * feat)],
+            cur: z(ns * rows * feat),
+            next: z(ns * rows * feat),
+            tmp: [z(2 * ns * rows * feat), z(ns * rows * feat)],
             scratch: z(1),
             cfg,
             obs_dim,
@@ -404,16 +404,13 @@ impl<B: Backend> Agent<B> {
     }
 
     /// Rows of steps `first .. first + T` of every seed's module of `h` (`[S, T+1, B, f]`) as
-    /// one `[S, T·B, f]` tensor: a view for one seed, a copy into `dst` for several.
+    /// one `[S, T·B, f]` tensor, copied into `dst` (one dispatch, whatever the seed count).
     fn seq_rows(&self, be: &B, h: &B::Tensor, first: usize, t: usize, b: usize, dst: &B::Tensor) -> B::Tensor {
         let (ns, f, n) = (self.seeds, self.feat_dim(), t * b);
-        if ns == 1 {
-            return Self::rows(h, 0, first, t, b, f).reshape(&[1, n, f]);
-        }
-        for s in 0..ns {
-            be.copy(&Self::rows(h, s, first, t, b, f).reshape(&[n * f]), &dst.sub(s * n * f, &[n * f]));
-        }
-        dst.sub(0, &[ns, n, f])
+        let src = h.sub(first * b * f, &[h.len() - first * b * f]);
+        let dst = dst.sub(0, &[ns, n, f]);
+        be.copy_blocks(Some(&src), &dst, &Blocks::rows(ns, n * f, (t + 1) * b * f, n * f));
+        dst
     }
 
     /// `xq[s·nq + k] = [h rows, a[s]]` for every critic module (h has one module per seed or
@@ -422,14 +419,17 @@ impl<B: Backend> Agent<B> {
         let (ns, nq, f, ad, n) = (self.seeds, self.cfg.critics(), self.feat_dim(), self.act_dim, t * b);
         let xq = self.xq.sub(0, &[ns * nq, n, f + ad]);
         let per_module = h.len() / ((t + 1) * b * f) == ns * nq;
-        for s in 0..ns {
-            for k in 0..nq {
-                let md = s * nq + k;
-                let xk = xq.sub(md * n * (f + ad), &[n, f + ad]);
-                be.copy_cols(&Self::rows(h, if per_module { md } else { s }, first, t, b, f), 0, &xk, 0, f);
-                be.copy_cols(&a.sub(s * n * ad, &[n, ad]), 0, &xk, f, ad);
-            }
-        }
+        let seq = (t + 1) * b * f;
+        // [seed, critic, row, col]: the summaries (one per seed, or one per critic module) ...
+        let (seed_stride, critic_stride) = if per_module { (nq * seq, seq) } else { (seq, 0) };
+        let hs = h.sub(first * b * f, &[h.len() - first * b * f]);
+        let out_strides = [nq * n * (f + ad), n * (f + ad), f + ad];
+        let blocks =
+            Blocks { dims: [ns, nq, n, f], src_strides: [seed_stride, critic_stride, f], dst_strides: out_strides, value: 0.0 };
+        be.copy_blocks(Some(&hs), &xq, &blocks);
+        // ... then the seed's actions
+        let blocks = Blocks { dims: [ns, nq, n, ad], src_strides: [n * ad, 0, ad], dst_strides: out_strides, value: 0.0 };
+        be.copy_blocks(Some(&a.sub(0, &[ns * n * ad])), &xq.sub(f, &[xq.len() - f]), &blocks);
         xq
     }
 
@@ -666,27 +666,27 @@ impl<B: Backend> Agent<B> {
             let m = enc.rnn.modules;
             let dfeat = enc.dfeat.sub(0, &[m, t + 1, b, f]);
             // the heads see steps 0..T: the last step's summaries get no gradient
-            for md in 0..m {
-                be.fill(&dfeat.sub((md * (t + 1) + t) * b * f, &[b * f]), 0.0);
-            }
+            let (seq, bf) = ((t + 1) * b * f, b * f);
+            be.copy_blocks(None, &dfeat.sub(t * bf, &[m * seq - t * bf]), &Blocks::rows(m, bf, 0, seq));
+            // rows 0..T of every module: the critic input's summary columns
+            let rows = Blocks { dims: [1, m, n, f], src_strides: [0, n * (f + ad), f + ad], dst_strides: [0, seq, f], value: 0.0 };
             if m == ns * nq {
-                for md in 0..m {
-                    be.copy_cols(&dxq.sub(md * n * (f + ad), &[n, f + ad]), 0, &Self::rows(&dfeat, md, 0, t, b, f), 0, f);
-                }
+                be.copy_blocks(Some(&dxq), &dfeat, &rows);
             } else {
-                // shared summarizer: the sum of the seed's critics' gradients
-                let (t0, t1) = (self.tmp[0].sub(0, &[n, f]), self.tmp[1].sub(0, &[n, f]));
-                for s in 0..ns {
-                    be.copy_cols(&dxq.sub(s * nq * n * (f + ad), &[n, f + ad]), 0, &t0, 0, f);
-                    for k in 1..nq {
-                        be.copy_cols(&dxq.sub((s * nq + k) * n * (f + ad), &[n, f + ad]), 0, &t1, 0, f);
-                        let acc = Self::rows(&dfeat, s, 0, t, b, f);
-                        be.binary(Binary::Add, &t0, &t1, &acc);
-                        if k + 1 < nq {
-                            be.copy(&acc, &t0);
-                        }
-                    }
-                }
+                // shared summarizer: the sum of each seed's critics' gradients (nq = 2), gathered
+                // critic-major [k, seed, row, col] so both halves are contiguous
+                assert_eq!(nq, 2, "a shared summarizer serves twin critics");
+                let both = self.tmp[0].sub(0, &[2 * ns * n * f]);
+                let gather = Blocks {
+                    dims: [ns, 2, n, f],
+                    src_strides: [2 * n * (f + ad), n * (f + ad), f + ad],
+                    dst_strides: [n * f, ns * n * f, f],
+                    value: 0.0,
+                };
+                be.copy_blocks(Some(&dxq), &both, &gather);
+                let sum = self.tmp[1].sub(0, &[ns * n * f]);
+                be.binary(Binary::Add, &both.sub(0, &[ns * n * f]), &both.sub(ns * n * f, &[ns * n * f]), &sum);
+                be.copy_blocks(Some(&sum), &dfeat, &Blocks::rows(ns, n * f, n * f, seq));
             }
             enc.ps.zero_grads(be);
             let x = if enc_kind == Encoder::PerNetwork { &obs_q } else { &obs };
@@ -852,11 +852,9 @@ impl<B: Backend> Agent<B> {
         );
         if let Some(enc) = self.actor_enc.as_mut() {
             let full = enc.dfeat.sub(0, &[ns, t + 1, b, f]);
-            for s in 0..ns {
-                let fs = full.sub(s * (t + 1) * b * f, &[(t + 1) * b * f]);
-                be.copy(&dfeat.sub(s * n * f, &[n * f]), &fs.sub(0, &[n * f]));
-                be.fill(&fs.sub(n * f, &[b * f]), 0.0);
-            }
+            let seq = (t + 1) * b * f;
+            be.copy_blocks(Some(&dfeat), &full, &Blocks::rows(ns, n * f, n * f, seq));
+            be.copy_blocks(None, &full.sub(n * f, &[ns * seq - n * f]), &Blocks::rows(ns, b * f, 0, seq));
             enc.ps.zero_grads(be);
             enc.rnn.backward(be, &enc.ps, obs, t + 1, b, &enc.work, None, &full, None);
             Self::adam(be, &mut enc.ps, enc_lr, cfg.grad_clip, &self.scratch);

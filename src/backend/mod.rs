@@ -133,6 +133,42 @@ impl AdamStep {
     }
 }
 
+/// Geometry of [`Backend::copy_blocks`]: index `(i, j, k, l)` reads
+/// `i·src_strides[0] + j·src_strides[1] + k·src_strides[2] + l` and writes the same with
+/// `dst_strides`; `l` runs over contiguous elements.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Blocks {
+    pub dims: [usize; 4],
+    pub src_strides: [usize; 3],
+    pub dst_strides: [usize; 3],
+    /// The fill value when there is no source.
+    pub value: f32,
+}
+
+impl Blocks {
+    /// `count` blocks of `len` contiguous elements, `src_stride` / `dst_stride` apart.
+    pub fn rows(count: usize, len: usize, src_stride: usize, dst_stride: usize) -> Blocks {
+        Blocks { dims: [1, 1, count, len], src_strides: [0, 0, src_stride], dst_strides: [0, 0, dst_stride], value: 0.0 }
+    }
+    pub fn elements(&self) -> usize {
+        self.dims.iter().product()
+    }
+    /// One past the largest index read (`strides`) or written.
+    pub fn extent(&self, strides: &[usize; 3]) -> usize {
+        if self.elements() == 0 {
+            return 0;
+        }
+        (0..3).map(|i| (self.dims[i] - 1) * strides[i]).sum::<usize>() + self.dims[3]
+    }
+    /// Both backends' checks: the blocks stay inside the views.
+    pub fn check(&self, src_len: Option<usize>, dst_len: usize) {
+        assert!(self.extent(&self.dst_strides) <= dst_len, "copy_blocks: {self:?} writes past a view of {dst_len}");
+        if let Some(n) = src_len {
+            assert!(self.extent(&self.src_strides) <= n, "copy_blocks: {self:?} reads past a view of {n}");
+        }
+    }
+}
+
 /// Recurrent cell types, with PyTorch's gate orders (LSTM i,f,g,o; GRU r,z,n; VRNN = Elman RNN
 /// with tanh).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -326,6 +362,12 @@ pub trait Backend {
     /// (the last dimension is the column; all leading dimensions are rows and must agree).
     /// Concatenation and slicing along features are both made of this.
     fn copy_cols(&self, src: &Self::Tensor, src_col: usize, dst: &Self::Tensor, dst_col: usize, ncols: usize);
+
+    /// A strided 4-D copy (or fill, `src = None`): for every `(i, j, k, l) < b.dims`,
+    /// `dst[i·ds₀ + j·ds₁ + k·ds₂ + l] = src[i·ss₀ + j·ss₁ + k·ss₂ + l]` (or `b.value`), indices
+    /// relative to each view. One dispatch moves every module's or seed's block at once
+    /// (initial states, step ranges of sequences, concatenated critic inputs).
+    fn copy_blocks(&self, src: Option<&Self::Tensor>, dst: &Self::Tensor, b: &Blocks);
 
     /// `out[i, :] = src[idx[i], :]` over the last dimension (`src` `[R, C]`, `out` `[len(idx), C]`).
     fn gather_rows(&self, src: &Self::Tensor, idx: &[u32], out: &Self::Tensor);

@@ -11,7 +11,7 @@
 //! `[G·H, in]`, `weight_hh_l{k}` `[G·H, H]`, `bias_ih_l{k}`, `bias_hh_l{k}` (module dim first).
 
 use super::{HostRng, Params, ParamsBuilder};
-use crate::backend::{Backend, Binary, Cell, Gemm, RnnBackward, RnnForward, RnnShape, TensorView};
+use crate::backend::{Backend, Binary, Blocks, Cell, Gemm, RnnBackward, RnnForward, RnnShape, TensorView};
 
 #[derive(Clone, Debug)]
 pub struct Rnn {
@@ -32,8 +32,10 @@ struct LayerWork<B: Backend> {
     /// `b_ih + b_hh` (LSTM, VRNN: both only appear summed, so the steps add them at once and
     /// the input projection needs no bias pass over its `T·B·G·H` outputs)
     bias: B::Tensor,
-    /// Contiguous outputs `[M, T, B, H]` (M > 1; one module's outputs are a view of `hs`).
+    /// Contiguous outputs `[M, T, B, H]`.
     out: B::Tensor,
+    /// Contiguous previous states `hs[0..T]` of every module, for `dW_hh`.
+    hprev: B::Tensor,
     dxp: B::Tensor,
     da: B::Tensor,
     carry: B::Tensor,
@@ -93,14 +95,11 @@ impl Rnn {
         self.cell != Cell::Gru
     }
 
-    /// Layer outputs `[M, T, B, H]` of the last forward over `t` steps of `b` sequences.
+    /// Layer outputs `[M, T, B, H]` of the last forward over `t` steps of `b` sequences (a
+    /// contiguous copy of `hs[1..]`: one dispatch for every module count, so batching seeds
+    /// adds no dispatches).
     fn outputs<B: Backend>(&self, lw: &LayerWork<B>, t: usize, b: usize) -> B::Tensor {
-        let (m, h) = (self.modules, self.hidden);
-        if m == 1 {
-            lw.hs.sub(b * h, &[1, t, b, h])
-        } else {
-            lw.out.sub(0, &[m, t, b, h])
-        }
+        lw.out.sub(0, &[self.modules, t, b, self.hidden])
     }
 
     pub fn work<B: Backend>(&self, be: &B, t_max: usize, b_max: usize) -> RnnWork<B> {
@@ -113,7 +112,8 @@ impl Rnn {
                 cs: be.zeros(&[m * (t_max + 1) * b_max * h]),
                 cache: be.zeros(&[(m * n * self.cell.cache_width() * h).max(1)]),
                 bias: be.zeros(&[m * gh]),
-                out: be.zeros(&[if m == 1 { 1 } else { m * n * h }]),
+                out: be.zeros(&[m * n * h]),
+                hprev: be.zeros(&[m * n * h]),
                 dxp: be.zeros(&[m * n * gh]),
                 da: be.zeros(&[m * n * gh]),
                 carry: be.zeros(&[m * b_max * h]),
@@ -168,21 +168,19 @@ impl Rnn {
             };
             let hs = lw.hs.sub(0, &[m, t + 1, b, h]);
             let cs = lw.cs.sub(0, &[m, t + 1, b, h]);
-            for md in 0..m {
-                let h0 = hs.sub(md * (t + 1) * b * h, &[b * h]);
-                let c0 = cs.sub(md * (t + 1) * b * h, &[b * h]);
-                match state {
-                    Some(st) => {
-                        be.copy(&st.h[l].sub(md * b * h, &[b * h]), &h0);
-                        if lstm {
-                            be.copy(&st.c[l].sub(md * b * h, &[b * h]), &c0);
-                        }
+            // initial states of every module at once: hs[md][0] (module stride (T+1)·B·H)
+            let (bh, seq) = (b * h, (t + 1) * b * h);
+            match state {
+                Some(st) => {
+                    be.copy_blocks(Some(&st.h[l]), &hs, &Blocks::rows(m, bh, bh, seq));
+                    if lstm {
+                        be.copy_blocks(Some(&st.c[l]), &cs, &Blocks::rows(m, bh, bh, seq));
                     }
-                    None => {
-                        be.fill(&h0, 0.0);
-                        if lstm {
-                            be.fill(&c0, 0.0);
-                        }
+                }
+                None => {
+                    be.copy_blocks(None, &hs, &Blocks::rows(m, bh, 0, seq));
+                    if lstm {
+                        be.copy_blocks(None, &cs, &Blocks::rows(m, bh, 0, seq));
                     }
                 }
             }
@@ -198,15 +196,13 @@ impl Rnn {
             be.rnn_forward(&shape, &f);
             // contiguous outputs [M, T, B, H] for the next layer and the heads
             let out = self.outputs(lw, t, b);
-            for md in 0..m {
-                if m > 1 {
-                    be.copy(&hs.sub((md * (t + 1) + 1) * b * h, &[t * b * h]), &out.sub(md * t * b * h, &[t * b * h]));
-                }
-                if let Some(st) = state {
-                    be.copy(&hs.sub((md * (t + 1) + t) * b * h, &[b * h]), &st.h[l].sub(md * b * h, &[b * h]));
-                    if lstm {
-                        be.copy(&cs.sub((md * (t + 1) + t) * b * h, &[b * h]), &st.c[l].sub(md * b * h, &[b * h]));
-                    }
+            let after_first = hs.sub(bh, &[m * seq - bh]);
+            be.copy_blocks(Some(&after_first), &out, &Blocks::rows(m, t * bh, seq, t * bh));
+            if let Some(st) = state {
+                let last = hs.sub(t * bh, &[m * seq - t * bh]);
+                be.copy_blocks(Some(&last), &st.h[l], &Blocks::rows(m, bh, seq, bh));
+                if lstm {
+                    be.copy_blocks(Some(&cs.sub(t * bh, &[m * seq - t * bh])), &st.c[l], &Blocks::rows(m, bh, seq, bh));
                 }
             }
             input = out;
@@ -266,13 +262,12 @@ impl Rnn {
             };
             // input weights: dW_ih += dxpᵀ·x (all steps at once; the biases' came with BPTT)
             be.gemm(&dxp, &input, None, &ps.grad(&self.name("weight_ih", l)), Gemm::tn().accumulate());
-            // recurrent weights: dW_hh += daᵀ·h_prev, per module (h_prev = hs[0..T])
+            // recurrent weights: dW_hh += daᵀ·h_prev (h_prev = hs[0..T] of every module, gathered
+            // contiguous: one product for all modules)
             let gw = ps.grad(&self.name("weight_hh", l));
-            for md in 0..m {
-                let a = rec.sub(md * t * b * gh, &[t * b, gh]);
-                let hp = hs.sub(md * (t + 1) * b * h, &[t * b, h]);
-                be.gemm(&a, &hp, None, &gw.sub(md * gh * h, &[gh, h]), Gemm::tn().accumulate());
-            }
+            let hp = lw.hprev.sub(0, &[m, t * b, h]);
+            be.copy_blocks(Some(&hs), &hp, &Blocks::rows(m, t * b * h, (t + 1) * b * h, t * b * h));
+            be.gemm(&rec.reshape(&[m, t * b, gh]), &hp, None, &gw, Gemm::tn().accumulate());
             // gradient of the input: the layer below's output, or the caller's dx
             let w_ih = ps.value(&self.name("weight_ih", l));
             if l > 0 {

@@ -508,6 +508,11 @@ impl<B: Backend> SeedRun<B> {
     /// Write seed `s`'s checkpoint at the current step (anywhere in an episode).
     fn checkpoint(&mut self, be: &B, agent: &Agent<B>, s: usize, wall_s: f64) -> Result<()> {
         let Some(dir) = self.dir.clone() else { return Ok(()) };
+        // everything logged up to this step must be on disk before the checkpoint that a
+        // resume keeps it for (a kill after the checkpoint would lose it otherwise)
+        if let Some(m) = self.metrics.as_mut() {
+            m.flush()?;
+        }
         self.ls.wall_s = wall_s;
         self.ls.replay_rng = self.replay_rng.position();
         self.ls.warm_rng = self.warm_rng.position();

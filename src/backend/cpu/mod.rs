@@ -15,6 +15,7 @@ use rayon::prelude::*;
 
 use super::view::{Storage, View};
 use super::{
+    Blocks,
     copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, RnnBackward,
     RnnForward, RnnShape, Scalar, TensorView, Unary,
 };
@@ -393,6 +394,32 @@ impl<T: Scalar> Backend for CpuBackend<T> {
             let si = src.offset + r * sc + src_col;
             let di = dst.offset + r * dc + dst_col;
             d[di..di + ncols].copy_from_slice(&s[si..si + ncols]);
+        }
+    }
+
+    fn copy_blocks(&self, src: Option<&CpuTensor<T>>, dst: &CpuTensor<T>, b: &Blocks) {
+        b.check(src.map(|s| s.len()), dst.len());
+        if let Some(s) = src {
+            no_alias("copy_blocks", dst, &[s]);
+        }
+        let [d0, d1, d2, len] = b.dims;
+        let (ss, ds) = (b.src_strides, b.dst_strides);
+        let s = src.map(|s| (s.r(), s.offset));
+        let mut d = dst.w();
+        let value = T::from_f64(b.value as f64);
+        for i in 0..d0 {
+            for j in 0..d1 {
+                for k in 0..d2 {
+                    let di = dst.offset + i * ds[0] + j * ds[1] + k * ds[2];
+                    match &s {
+                        Some((sv, so)) => {
+                            let si = so + i * ss[0] + j * ss[1] + k * ss[2];
+                            d[di..di + len].copy_from_slice(&sv[si..si + len]);
+                        }
+                        None => d[di..di + len].fill(value),
+                    }
+                }
+            }
         }
     }
 

@@ -1,7 +1,7 @@
 //! `shaders/indexing.wgsl`: column copies (concat / slice along features) and row gathers.
 
 use super::{no_alias, GpuBackend, GpuTensor};
-use crate::backend::{copy_cols_geometry, Backend, TensorView};
+use crate::backend::{copy_cols_geometry, Backend, Blocks, TensorView};
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -68,4 +68,42 @@ pub(super) fn gather_rows(be: &GpuBackend, src: &GpuTensor, idx: &[u32], out: &G
     };
     let key = GpuBackend::kernel_key("indexing.wgsl", "gather_rows", 2, 1);
     be.dispatch(key, &[src, &idx_t, out], &p, be.grid_1d(idx.len() * c, WG));
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BlockParams {
+    dims: [u32; 4],
+    src_off: u32,
+    src_strides: [u32; 3],
+    dst_off: u32,
+    dst_strides: [u32; 3],
+    value: f32,
+    fill: u32,
+    pad: [u32; 2],
+}
+
+pub(super) fn copy_blocks(be: &GpuBackend, src: Option<&GpuTensor>, dst: &GpuTensor, b: &Blocks) {
+    b.check(src.map(|s| s.len()), dst.len());
+    if let Some(s) = src {
+        no_alias("copy_blocks", dst, &[s]);
+    }
+    let n = b.elements();
+    if n == 0 {
+        return;
+    }
+    let u = |v: &[usize]| v.iter().map(|&x| x as u32).collect::<Vec<u32>>();
+    let p = BlockParams {
+        dims: u(&b.dims).try_into().unwrap(),
+        src_off: src.map(|s| s.off()).unwrap_or(0),
+        src_strides: u(&b.src_strides).try_into().unwrap(),
+        dst_off: dst.off(),
+        dst_strides: u(&b.dst_strides).try_into().unwrap(),
+        value: b.value,
+        fill: src.is_none() as u32,
+        pad: [0; 2],
+    };
+    let key = GpuBackend::kernel_key("indexing.wgsl", "copy_blocks", 2, 1);
+    let s = src.unwrap_or(&be.dummy);
+    be.dispatch(key, &[s, &be.dummy, dst], &p, be.grid_1d(n, WG));
 }

@@ -31,7 +31,7 @@ use anyhow::{anyhow, bail, Result};
 
 use super::device::describe_adapter;
 use super::view::{Storage, View};
-use super::{AdamStep, Backend, Binary, Gemm, RnnBackward, RnnForward, RnnShape, TensorView, Unary};
+use super::{AdamStep, Backend, Binary, Blocks, Gemm, RnnBackward, RnnForward, RnnShape, TensorView, Unary};
 
 pub use gemm::GemmVariant;
 
@@ -476,6 +476,10 @@ impl Backend for GpuBackend {
 
     fn copy_cols(&self, src: &GpuTensor, src_col: usize, dst: &GpuTensor, dst_col: usize, ncols: usize) {
         indexing::copy_cols(self, src, src_col, dst, dst_col, ncols);
+    }
+
+    fn copy_blocks(&self, src: Option<&GpuTensor>, dst: &GpuTensor, b: &Blocks) {
+        indexing::copy_blocks(self, src, dst, b);
     }
 
     fn gather_rows(&self, src: &GpuTensor, idx: &[u32], out: &GpuTensor) {
