@@ -398,11 +398,6 @@ impl<B: Backend> Agent<B> {
         x
     }
 
-    /// Rows of steps `first .. first + T` of module `md` of a feature tensor `[M, T+1, B, f]`.
-    fn rows(f: &B::Tensor, md: usize, first: usize, t: usize, b: usize, width: usize) -> B::Tensor {
-        f.sub((md * (t + 1) + first) * b * width, &[t * b, width])
-    }
-
     /// Rows of steps `first .. first + T` of every seed's module of `h` (`[S, T+1, B, f]`) as
     /// one `[S, T·B, f]` tensor, copied into `dst` (one dispatch, whatever the seed count).
     fn seq_rows(&self, be: &B, h: &B::Tensor, first: usize, t: usize, b: usize, dst: &B::Tensor) -> B::Tensor {
