@@ -9,4 +9,5 @@ pub mod nn;
 pub mod replay;
 pub mod report;
 pub mod store;
+pub mod sweep;
 pub mod train;

@@ -83,6 +83,10 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         episodes: usize,
     },
+    /// Sweeps: plan (algorithms x environments x seeds) into a folder, then run the tasks here
+    /// (--local N) or as a Slurm job array (--slurm); `sweep run DIR --task N` runs one task,
+    /// resumably; `sweep status DIR` shows progress.
+    Sweep(Box<rocp_gpu::sweep::cli::SweepArgs>),
     /// Export a run's metrics (metrics.mcap) as one CSV per channel, for pandas users.
     Export {
         #[command(subcommand)]
@@ -287,6 +291,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out.display(),
                 out.join("index.html").display()
             );
+        }
+        Command::Sweep(args) => {
+            // sweep run exits 75 when stopped by a signal (resumable: Slurm requeues it)
+            let code = rocp_gpu::sweep::cli::run(*args)?;
+            if code != 0 {
+                use std::io::Write;
+                let _ = std::io::stdout().flush();
+                std::process::exit(code);
+            }
         }
         Command::Export { what: ExportWhat::Csv { run_dir } } => {
             for p in rocp_gpu::metrics::export_csv(&run_dir)? {

@@ -1,0 +1,430 @@
+//! `rocp-gpu sweep run DIR --task N`: run one task of a sweep, idempotently. A finished seed is
+//! skipped, a started one (a valid checkpoint below its `steps`) resumes, a new one starts (a
+//! run folder without a valid checkpoint starts over). The task's state goes to
+//! `tasks/task-N.json`, the training output to `tasks/task-N.log`; `tasks/task-N.lock` is held
+//! while it runs, so a second `sweep run` of the same task refuses to start.
+//!
+//! Exit status: 0 every seed finished; 75 stopped by SIGTERM/SIGINT (or the training process
+//! was), resumable; 1 a seed failed (the others still ran) or the task could not run.
+
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::{format_seeds, format_utc, hostname, now_unix, signals, task_file, write_atomic, Plan, Task, EXIT_STOPPED};
+use crate::train::checkpoint;
+
+/// Seconds between heartbeats (rewrites of `tasks/task-N.json`) while a task runs.
+const HEARTBEAT_S: u64 = 30;
+/// A running task whose heartbeat is older than this (on another machine) is taken as gone.
+pub(crate) const STALE_S: u64 = 120;
+/// A signal that reached this process but not (apparently) its training process is passed on
+/// after this long. Slurm (`scancel --signal`, `--signal=TERM@120`, preemption) and a terminal's
+/// Ctrl-C signal every process of the task at once; this covers `kill PID` of this process.
+pub(crate) const FORWARD_AFTER: Duration = Duration::from_secs(10);
+
+/// `tasks/task-N.json`: the task's last known state.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TaskRecord {
+    pub task: usize,
+    /// `running`, `done`, `stopped` (by a signal: resumable) or `failed`.
+    pub state: String,
+    /// Starts of this task so far (a Slurm requeue is a start).
+    pub attempts: u32,
+    pub host: String,
+    pub pid: u32,
+    /// `ARRAYJOB_TASK` (or the job id) and restart count when Slurm runs the task.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slurm_job: Option<String>,
+    /// Unix times: this attempt's start, the last heartbeat, the end.
+    pub started: u64,
+    pub updated: u64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ended: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exit_code: Option<i32>,
+    /// Why the task failed or stopped: the seed, the exit status, the training's error line.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+}
+
+impl TaskRecord {
+    pub fn load(sweep: &Path, id: usize) -> Option<TaskRecord> {
+        let text = std::fs::read_to_string(task_file(sweep, id, "json")).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+
+    fn save(&self, sweep: &Path) -> Result<()> {
+        write_atomic(&task_file(sweep, self.task, "json"), serde_json::to_string_pretty(self)?.as_bytes())
+    }
+}
+
+/// Where a run stands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SeedState {
+    /// No valid checkpoint (or no run folder): start it (over).
+    New,
+    /// A valid checkpoint at this step, below the run's `steps`: resume it.
+    Started(u64),
+    /// The newest valid checkpoint is at (or past) the run's `steps`.
+    Finished(u64),
+}
+
+/// The state of the run in `dir` and its step budget (its `config.toml`'s `steps`, else
+/// `plan_steps`).
+pub fn seed_state(dir: &Path, plan_steps: u64) -> (SeedState, u64) {
+    let cfg = dir.join("config.toml");
+    let budget = if cfg.is_file() {
+        crate::train::Config::resolve(None, None, Some(&cfg), &[]).map(|c| c.steps).unwrap_or(plan_steps)
+    } else {
+        plan_steps
+    };
+    if !cfg.is_file() || !dir.join("checkpoints").is_dir() {
+        return (SeedState::New, budget);
+    }
+    match checkpoint::latest_valid(dir) {
+        Ok((_, step)) if step >= budget => (SeedState::Finished(step), budget),
+        Ok((_, step)) => (SeedState::Started(step), budget),
+        Err(_) => (SeedState::New, budget),
+    }
+}
+
+/// Take the task's lock (waiting up to 2 s for a `sweep status` that holds it for a moment);
+/// None when another process holds it. A filesystem without locks only gets a warning.
+pub(crate) fn try_lock(sweep: &Path, id: usize, wait: Duration) -> Result<Option<File>> {
+    let path = task_file(sweep, id, "lock");
+    let f = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    let t0 = Instant::now();
+    loop {
+        match f.try_lock() {
+            Ok(()) => return Ok(Some(f)),
+            Err(std::fs::TryLockError::WouldBlock) if t0.elapsed() < wait => {
+                std::thread::sleep(Duration::from_millis(50))
+            }
+            Err(std::fs::TryLockError::WouldBlock) => return Ok(None),
+            Err(std::fs::TryLockError::Error(e)) => {
+                eprintln!("warning: {}: cannot lock ({e}); not guarding against a second runner", path.display());
+                return Ok(Some(f));
+            }
+        }
+    }
+}
+
+/// Whether a process holds the task's lock: None when that cannot be told (no locks here).
+pub(crate) fn lock_held(sweep: &Path, id: usize) -> Option<bool> {
+    let Ok(f) = File::open(task_file(sweep, id, "lock")) else {
+        return Some(false);
+    };
+    match f.try_lock_shared() {
+        Ok(()) => Some(false),
+        Err(std::fs::TryLockError::WouldBlock) => Some(true),
+        Err(std::fs::TryLockError::Error(_)) => None,
+    }
+}
+
+/// What a task's seeds came to.
+enum Outcome {
+    Done,
+    Stopped(String),
+    Failed(String),
+}
+
+/// A running task: its plan, log and record.
+struct Ctx<'a> {
+    sweep: &'a Path,
+    plan: &'a Plan,
+    task: &'a Task,
+    exe: PathBuf,
+    log: File,
+    log_path: PathBuf,
+    rec: TaskRecord,
+    last_beat: Instant,
+}
+
+impl Ctx<'_> {
+    /// A line for the log (timestamped) and stderr.
+    fn say(&mut self, msg: &str) {
+        let line = format!("[sweep {}] task {}: {msg}", format_utc(now_unix()), self.task.id);
+        eprintln!("{line}");
+        let _ = writeln!(self.log, "{line}");
+    }
+
+    fn beat(&mut self) {
+        if self.last_beat.elapsed() >= Duration::from_secs(HEARTBEAT_S) {
+            self.last_beat = Instant::now();
+            self.rec.updated = now_unix();
+            if let Err(e) = self.rec.save(self.sweep) {
+                eprintln!("warning: {e:#}");
+            }
+        }
+    }
+
+    /// Run one training process (output appended to the log) until it exits; a caught signal
+    /// is passed on to it if it is still running `FORWARD_AFTER` later.
+    fn run_child(&mut self, mut cmd: Command) -> Result<ExitStatus> {
+        cmd.stdin(Stdio::null()).stdout(self.log.try_clone()?).stderr(self.log.try_clone()?);
+        let mut child = cmd.spawn().with_context(|| format!("starting {}", self.exe.display()))?;
+        let (mut since, mut forwarded) = (None::<Instant>, false);
+        loop {
+            if let Some(st) = child.try_wait()? {
+                return Ok(st);
+            }
+            if let Some(sig) = signals::caught() {
+                let t0 = *since.get_or_insert_with(Instant::now);
+                if !forwarded && t0.elapsed() >= FORWARD_AFTER {
+                    forwarded = true;
+                    self.say(&format!("training (pid {}) still running: passing signal {sig} on", child.id()));
+                    signals::send(child.id(), sig);
+                }
+            }
+            self.beat();
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+/// How a training process ended.
+enum Exit {
+    Ok,
+    Stopped(String),
+    Failed(String),
+}
+
+fn classify(st: ExitStatus) -> Exit {
+    if st.success() {
+        return Exit::Ok;
+    }
+    #[cfg(unix)]
+    let sig = std::os::unix::process::ExitStatusExt::signal(&st);
+    #[cfg(not(unix))]
+    let sig: Option<i32> = None;
+    let how = match (st.code(), sig) {
+        (Some(c), _) => format!("exit status {c}"),
+        (None, Some(s)) => format!("killed by signal {s}"),
+        (None, None) => "ended abnormally".to_string(),
+    };
+    // 75: stopped cleanly, resumable; SIGTERM/SIGINT: a training process without a handler.
+    // Whatever ends a process once this one has caught a signal counts as the stop too: a real
+    // failure shows again when the task resumes.
+    if st.code() == Some(EXIT_STOPPED) || matches!(sig, Some(2) | Some(15)) || signals::caught().is_some() {
+        Exit::Stopped(how)
+    } else {
+        Exit::Failed(how)
+    }
+}
+
+/// The training's error message in the log written since `offset`: its last `error:` line,
+/// else its last line.
+fn error_line(path: &Path, offset: u64) -> String {
+    let mut text = String::new();
+    if let Ok(mut f) = File::open(path) {
+        let _ = f.seek(SeekFrom::Start(offset));
+        let _ = f.take(1 << 20).read_to_string(&mut text);
+    }
+    let lines: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with("[sweep ")).collect();
+    let line = lines.iter().rev().find(|l| l.starts_with("error:")).or(lines.last()).copied().unwrap_or("no output");
+    line.chars().take(400).collect()
+}
+
+/// The config keys in which a run's `config.toml` differs from `cfg`.
+fn config_differences(dir: &Path, cfg: &crate::train::Config) -> Vec<String> {
+    let Ok(run) = crate::train::Config::resolve(None, None, Some(&dir.join("config.toml")), &[]) else {
+        return Vec::new();
+    };
+    let (Ok(a), Ok(b)) = (toml::Table::try_from(&run), toml::Table::try_from(cfg)) else {
+        return Vec::new();
+    };
+    let keys: std::collections::BTreeSet<&String> =
+        a.keys().chain(b.keys()).filter(|k| a.get(*k) != b.get(*k)).collect();
+    keys.into_iter().cloned().collect()
+}
+
+/// Remove what a run that never reached a valid checkpoint left (its metrics, partial
+/// checkpoints), so that it starts over cleanly.
+fn clear_partial(dir: &Path) -> Result<bool> {
+    let mut removed = false;
+    for p in [dir.join("metrics.mcap"), dir.join("checkpoints")] {
+        if p.is_dir() {
+            std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
+            removed = true;
+        } else if p.exists() {
+            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+            removed = true;
+        }
+    }
+    Ok(removed)
+}
+
+// ================================================================================================
+// run_task_seeds: THE ONE PLACE that runs a task's seeds.
+//
+// Today: one `rocp-gpu train` child process per seed, in turn (resume a started run, start a new
+// one, skip a finished one), each writing `<task dir>/seed-N/`. When several seeds train in one
+// process (`train --seeds ... --out <task dir>` / `rocp_gpu::train::train_seeds`), this becomes
+// one call for the task's unfinished seeds: start the new ones, resume the started ones. What the
+// rest of the sweep relies on: every seed's run folder is `Plan::run_dir`, a finished run's newest
+// valid checkpoint is at its `steps`, and a training process stopped by a signal exits 75 (or
+// dies by SIGTERM/SIGINT) and resumes exactly.
+// ================================================================================================
+fn run_task_seeds(ctx: &mut Ctx) -> Result<Outcome> {
+    let (plan, task) = (ctx.plan, ctx.task);
+    let mut failures = Vec::new();
+    for &seed in &task.seeds {
+        if let Some(sig) = signals::caught() {
+            return Ok(Outcome::Stopped(format!("signal {sig} before seed {seed}")));
+        }
+        let dir = Plan::run_dir(ctx.sweep, task, seed);
+        let cfg = plan.run_config(task, seed)?;
+        let mut cmd = Command::new(&ctx.exe);
+        match seed_state(&dir, cfg.steps) {
+            (SeedState::Finished(step), _) => {
+                ctx.say(&format!("seed {seed}: finished (step {step}), skipped"));
+                continue;
+            }
+            (SeedState::Started(step), budget) => {
+                ctx.say(&format!("seed {seed}: resuming {} from step {step} of {budget}", dir.display()));
+                let keys = config_differences(&dir, &cfg);
+                if !keys.is_empty() {
+                    ctx.say(&format!(
+                        "seed {seed}: warning: its config.toml differs from the plan in {}; it resumes with its own \
+                         (delete the run folder to start it over with the plan's)",
+                        keys.join(", ")
+                    ));
+                }
+                cmd.arg("train").arg("--resume").arg(&dir);
+            }
+            (SeedState::New, _) => {
+                if clear_partial(&dir)? {
+                    ctx.say(&format!("seed {seed}: no valid checkpoint in {}: starting over", dir.display()));
+                }
+                ctx.say(&format!("seed {seed}: starting {}", dir.display()));
+                cmd.args(["train", "--algo", &task.algo, "--env", &task.env, "--seed", &seed.to_string(), "--out"]);
+                cmd.arg(&dir);
+                for s in plan.run_sets(task) {
+                    cmd.arg("--set").arg(s);
+                }
+            }
+        }
+        let offset = std::fs::metadata(&ctx.log_path).map(|m| m.len()).unwrap_or(0);
+        let st = ctx.run_child(cmd)?;
+        match classify(st) {
+            Exit::Ok => match seed_state(&dir, cfg.steps) {
+                (SeedState::Finished(step), _) => ctx.say(&format!("seed {seed}: finished at step {step}")),
+                (s, budget) => {
+                    let msg = format!("seed {seed}: training ended without a checkpoint at step {budget} ({s:?})");
+                    ctx.say(&msg);
+                    failures.push(msg);
+                }
+            },
+            Exit::Stopped(how) => {
+                ctx.say(&format!("seed {seed}: stopped ({how}); resumable"));
+                return Ok(Outcome::Stopped(format!("seed {seed}: {how}")));
+            }
+            Exit::Failed(how) => {
+                let line = error_line(&ctx.log_path, offset);
+                let msg = format!("seed {seed} ({how}): {}", line.strip_prefix("error: ").unwrap_or(&line));
+                ctx.say(&format!("failed: {msg}"));
+                failures.push(msg);
+            }
+        }
+    }
+    Ok(if failures.is_empty() { Outcome::Done } else { Outcome::Failed(failures.join("; ")) })
+}
+
+fn slurm_job() -> Option<String> {
+    let v = |k: &str| std::env::var(k).ok().filter(|s| !s.is_empty());
+    let job = match (v("SLURM_ARRAY_JOB_ID"), v("SLURM_ARRAY_TASK_ID")) {
+        (Some(a), Some(t)) => format!("{a}_{t}"),
+        _ => v("SLURM_JOB_ID")?,
+    };
+    Some(match v("SLURM_RESTART_COUNT") {
+        Some(r) => format!("{job} (restart {r})"),
+        None => job,
+    })
+}
+
+/// Run task `id` of the sweep in `sweep`; the process exit status (0, 75 or 1, see above).
+pub fn run_task(sweep: &Path, id: usize) -> Result<i32> {
+    let plan = Plan::load(sweep)?;
+    let task = plan.task(id)?;
+    std::fs::create_dir_all(sweep.join("tasks"))?;
+    let host = hostname();
+    let prev = TaskRecord::load(sweep, id);
+    let Some(_lock) = try_lock(sweep, id, Duration::from_secs(2))? else {
+        let who = prev.as_ref().map(|r| format!(" (pid {} on {})", r.pid, r.host)).unwrap_or_default();
+        bail!("task {id} is already running{who}");
+    };
+    if let Some(r) = prev.as_ref().filter(|r| r.state == "running" && r.host != host) {
+        let age = now_unix().saturating_sub(r.updated);
+        if age < STALE_S {
+            bail!("task {id} is running on {} (pid {}, heartbeat {age} s ago)", r.host, r.pid);
+        }
+    }
+    // a task whose seeds are all finished is done: nothing to start
+    let finished = task.seeds.iter().all(|&s| {
+        let steps = plan.run_config(task, s).map(|c| c.steps).unwrap_or(u64::MAX);
+        matches!(seed_state(&Plan::run_dir(sweep, task, s), steps).0, SeedState::Finished(_))
+    });
+    let now = now_unix();
+    if finished {
+        eprintln!("task {id} ({} on {}): every seed finished, nothing to run", task.algo, task.env);
+        if prev.as_ref().map(|r| r.state.as_str()) != Some("done") {
+            let mut r = prev.unwrap_or(TaskRecord { task: id, host, started: now, ..Default::default() });
+            (r.state, r.updated, r.ended, r.exit_code, r.message) = ("done".into(), now, Some(now), Some(0), None);
+            r.save(sweep)?;
+        }
+        return Ok(0);
+    }
+    signals::install();
+    let log_path = task_file(sweep, id, "log");
+    let log = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let rec = TaskRecord {
+        task: id,
+        state: "running".into(),
+        attempts: prev.map(|r| r.attempts).unwrap_or(0) + 1,
+        host: host.clone(),
+        pid: std::process::id(),
+        slurm_job: slurm_job(),
+        started: now,
+        updated: now,
+        ..Default::default()
+    };
+    rec.save(sweep)?;
+    let exe = std::env::current_exe().context("locating the rocp-gpu binary")?;
+    let mut ctx = Ctx { sweep, plan: &plan, task, exe, log, log_path, rec, last_beat: Instant::now() };
+    let slurm = ctx.rec.slurm_job.as_ref().map(|j| format!(", Slurm job {j}")).unwrap_or_default();
+    ctx.say(&format!(
+        "{} on {}, seeds {}: attempt {}, pid {} on {host}{slurm}",
+        task.algo,
+        task.env,
+        format_seeds(&task.seeds),
+        ctx.rec.attempts,
+        std::process::id()
+    ));
+    let (state, code, message) = match run_task_seeds(&mut ctx) {
+        Ok(Outcome::Done) => ("done", 0, None),
+        Ok(Outcome::Stopped(m)) => ("stopped", EXIT_STOPPED, Some(m)),
+        Ok(Outcome::Failed(m)) => ("failed", 1, Some(m)),
+        Err(e) => ("failed", 1, Some(format!("{e:#}"))),
+    };
+    ctx.say(&format!("{state}{}", message.as_ref().map(|m| format!(": {m}")).unwrap_or_default()));
+    let end = now_unix();
+    let r = &mut ctx.rec;
+    (r.state, r.updated, r.ended, r.exit_code, r.message) = (state.into(), end, Some(end), Some(code), message);
+    ctx.rec.save(sweep)?;
+    Ok(code)
+}
