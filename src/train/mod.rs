@@ -441,6 +441,11 @@ fn run<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool, res
         // checkpoints at episode boundaries, so no environment state needs saving
         let at_boundary = ep_len == 0;
         if let Some(dir) = out.filter(|_| at_boundary && (ls.step >= next_checkpoint || ls.step == cfg.steps)) {
+            // the metrics reach the disk before the checkpoint does: a run killed after it
+            // resumes with every message logged up to it
+            if let Some(m) = metrics.as_mut() {
+                m.flush()?;
+            }
             ls.wall_s = start.elapsed().as_secs_f64();
             ls.replay_rng = rng.position();
             ls.warm_rng = warm_rng.position();
