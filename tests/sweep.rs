@@ -215,7 +215,9 @@ fn run_local_and_status_in_every_state() {
     // task 0: sac; task 1: td3, diverging (lr 1e38); task 2: rsac, stopped by SIGTERM and resumed
     ok(&plan_args("sac,td3,rsac", &ds, "600"));
     set_task_overrides(&d, 1, &["lr=1e38"]);
-    set_task_overrides(&d, 2, &["steps=1400"]);
+    // evaluations (metrics flushes) off the checkpoint steps: a run killed after a checkpoint
+    // still has every message up to it
+    set_task_overrides(&d, 2, &["steps=1400", "eval_every=300"]);
     let s = status(&d).unwrap();
     assert!(s.iter().all(|t| t.state == "not started" && t.seeds.iter().all(|s| s.step == 0)), "{s:?}");
     let table = ok(&["sweep", "status", &ds]);
