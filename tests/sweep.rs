@@ -272,8 +272,11 @@ fn run_local_and_status_in_every_state() {
     // a second runner of the same task is refused
     let o = rocp(&["sweep", "run", &ds, "--task", "2"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already running"));
-    let st = Command::new("kill").args(["-TERM", "--", &format!("-{}", child.id())]).status().unwrap();
-    assert!(st.success());
+    extern "C" {
+        fn kill(pid: i32, sig: i32) -> i32;
+    }
+    // SAFETY: kill(2) on the process group the test started
+    assert_eq!(unsafe { kill(-(child.id() as i32), 15) }, 0);
     let code = child.wait().unwrap().code();
     assert_eq!(code, Some(75), "a stopped task exits 75");
     let t2 = state(&d, 2);
