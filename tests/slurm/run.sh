@@ -298,7 +298,11 @@ done
 grep -q "^0  *sac  *pendulum  *0  *stopped " "$WORK/status-b.txt" || fail "sweep status does not show the task stopped"
 "$BIN" sweep status "$B" --json >"$WORK/status-b.json"
 log "stopped with metrics to step $(sed -n 's/^ *"step": \([0-9]*\),$/\1/p' "$WORK/status-b.json"), newest checkpoint at step $(sed -n 's/^ *"checkpoint": \([0-9]*\),$/\1/p' "$WORK/status-b.json") (what the metrics have past it is logged again on resume)"
-log "job $TASK_B requeued itself; starting it now (Slurm holds a requeued job for about 2 minutes)"
+# Slurm holds a requeued job for cred_expire (120 s) before it starts it again; start it sooner,
+# but not within the second its old instance was killed in (slurmd would refuse the launch: the
+# new job credential would not be newer than the revoked one, at one-second resolution)
+log "job $TASK_B requeued itself; starting it again in 2 s instead of Slurm's 2 minutes"
+sleep 2
 scontrol update JobId="$TASK_B" StartTime=now
 wait_job "$JOB_B" 300
 [ "$(job_field "$TASK_B" JobState)" = COMPLETED ] && [ "$(job_field "$TASK_B" ExitCode)" = 0:0 ] ||
