@@ -111,6 +111,25 @@ fn rsac_with_a_small_lstm_beats_random_on_pendulum_p() {
 }
 
 #[test]
+fn rsac_with_a_small_lstm_learns_reacher_pomdp() {
+    // The goal shows only in the first observation: the summarizer must remember it. Single
+    // 5-episode evaluations are noisy (a random actor's range about -15 to -7), so the bar is on
+    // the mean of the last three evaluations. Measured with this config (LSTM 1x32, MLPs 64x64,
+    // CPU backend, 2026-12-16 code, seeds 0-3; RESULTS.md): first three evaluations (a still
+    // random actor) -12.4 / -11.1 / -12.8 / -11.4, last three (13k-15k steps) -8.4 / -8.1 /
+    // -8.1 / -8.3. So the bar, -9.0 over the last three, is clear of random and of the spread.
+    let c = cfg(
+        "rsac",
+        "reacher-pomdp",
+        &["steps=15000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
+    );
+    let out = train(&CpuBackend::<f32>::new(), &c, None, false).unwrap();
+    let last: Vec<f64> = out.records.iter().rev().take(3).map(|r| r.eval_return_mean).collect();
+    let mean = last.iter().sum::<f64>() / 3.0;
+    assert!(mean >= -9.0, "RSAC on reacher-pomdp: last three evaluations {last:?}, mean {mean} (random: about -12)");
+}
+
+#[test]
 fn every_agent_and_cell_runs_end_to_end() {
     let dir = std::env::temp_dir().join(format!("rocp-train-{}", std::process::id()));
     for (algo, env, extra) in [

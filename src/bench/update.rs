@@ -81,6 +81,37 @@ fn batch(t: usize, b: usize, od: usize, ad: usize, seed: u64) -> Batch {
 /// Median ms per update. Each timed call runs one full cycle of updates (TD3: `policy_delay`
 /// of them, one with the actor's step), so the median is the average update, not the shorter
 /// critic-only one.
+/// The benchmark's agent (`seeds` seeds batched), one random batch per seed, and the updates
+/// in one cycle (TD3: `policy_delay`, one with the actor's step).
+fn setup<B: Backend>(be: &B, algo: &str, t: usize, size: Size, seeds: usize) -> Result<(Agent<B>, Vec<Batch>, u64)> {
+    let mut cfg = AgentConfig::paper(algo)?;
+    if size == Size::Small {
+        (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 32, vec![64, 64]);
+    }
+    let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 };
+    let (od, ad) = (3, 1);
+    let (t, b) = if cfg.recurrent() { (t, 10) } else { (1, 100) };
+    let agent_seeds: Vec<u64> = (0..seeds as u64).map(|s| s + 1).collect();
+    let agent = Agent::new_seeds(be, cfg, od, ad, t, b, &agent_seeds);
+    let bts: Vec<Batch> = (0..seeds as u64).map(|s| batch(t, b, od, ad, 2 + s)).collect();
+    Ok((agent, bts, cycle))
+}
+
+/// One cycle of updates; a divergence is an error.
+fn cycle_updates<B: Backend>(be: &B, agent: &mut Agent<B>, bts: &[Batch], cycle: u64) -> Result<()> {
+    let refs: Vec<Option<&Batch>> = bts.iter().map(Some).collect();
+    for _ in 0..cycle {
+        for r in agent.update_seeds(be, &refs, true) {
+            if let crate::algo::agent::SeedUpdate::Diverged(m) = r {
+                anyhow::bail!(m);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Median ms per update (of all seeds together). Each timed call runs one full cycle of
+/// updates, so the median is the average update, not the shorter critic-only one.
 fn time_update<B: Backend>(
     be: &B,
     sync: &dyn Fn(),
@@ -90,26 +121,12 @@ fn time_update<B: Backend>(
     seeds: usize,
     samples: usize,
 ) -> Result<f64> {
-    let mut cfg = AgentConfig::paper(algo)?;
-    if size == Size::Small {
-        (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 32, vec![64, 64]);
-    }
-    let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 };
-    let (od, ad) = (3, 1);
-    let (t, b) = if cfg.recurrent() { (t, 10) } else { (1, 100) };
-    let agent_seeds: Vec<u64> = (0..seeds as u64).map(|s| s + 1).collect();
-    let mut agent = Agent::new_seeds(be, cfg, od, ad, t, b, &agent_seeds);
-    let bts: Vec<Batch> = (0..seeds as u64).map(|s| batch(t, b, od, ad, 2 + s)).collect();
-    let refs: Vec<Option<&Batch>> = bts.iter().map(Some).collect();
+    let (mut agent, bts, cycle) = setup(be, algo, t, size, seeds)?;
     let mut err = None;
     let ms = median_time(
         || {
-            for _ in 0..cycle {
-                for r in agent.update_seeds(be, &refs, true) {
-                    if let crate::algo::agent::SeedUpdate::Diverged(m) = r {
-                        err = Some(m);
-                    }
-                }
+            if let Err(e) = cycle_updates(be, &mut agent, &bts, cycle) {
+                err = Some(e);
             }
         },
         sync,
@@ -117,20 +134,21 @@ fn time_update<B: Backend>(
         1.0,
     );
     match err {
-        Some(e) => anyhow::bail!(e),
+        Some(e) => Err(e),
         None => Ok(ms * 1e3 / cycle as f64),
     }
 }
 
-/// Dispatches and submissions of one update cycle on wgpu, per update.
+/// Dispatches and submissions per update on wgpu (one cycle after a warm-up cycle).
 fn count_update(g: &GpuBackend, algo: &str, t: usize, size: Size, seeds: usize) -> Result<(f64, f64)> {
+    let (mut agent, bts, cycle) = setup(g, algo, t, size, seeds)?;
+    cycle_updates(g, &mut agent, &bts, cycle)?;
+    g.sync();
     let (d0, s0) = (g.dispatch_count(), g.submit_count());
-    time_update(g, &|| g.sync(), algo, t, size, seeds, 1)?;
-    // time_update ran one warm-up and one timed cycle (median_time with one sample)
-    let cfg = AgentConfig::paper(algo)?;
-    let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 } as f64;
-    let calls = 2.0 * cycle;
-    Ok(((g.dispatch_count() - d0) as f64 / calls, (g.submit_count() - s0) as f64 / calls))
+    cycle_updates(g, &mut agent, &bts, cycle)?;
+    g.sync();
+    let n = cycle as f64;
+    Ok(((g.dispatch_count() - d0) as f64 / n, (g.submit_count() - s0) as f64 / n))
 }
 
 /// `algos` (default: all) at T=200 (and RSAC at T=50) on the CPU backend and, when
