@@ -99,6 +99,15 @@ enum Cmd {
     Copy { src: Arc<GpuBuf>, src_off: u64, dst: Arc<GpuBuf>, dst_off: u64, bytes: u64 },
 }
 
+/// Host transfers of a [`GpuBackend`] (see [`GpuBackend::transfers`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Transfers {
+    pub reads: u64,
+    pub writes: u64,
+    pub bytes_down: u64,
+    pub bytes_up: u64,
+}
+
 pub struct GpuBackend {
     device: wgpu::Device,
     queue: wgpu::Queue,
@@ -111,6 +120,8 @@ pub struct GpuBackend {
     next_id: Cell<u64>,
     dispatches: Cell<u64>,
     submits: Cell<u64>,
+    /// Host transfers: reads (each a full round trip), writes, and their bytes.
+    transfers: Cell<Transfers>,
     /// Bound where a kernel's layout has a slot the op does not use.
     dummy: GpuTensor,
     /// Second and third dummies, for kernels with several optional read-write slots (one
@@ -176,6 +187,7 @@ impl GpuBackend {
             next_id: Cell::new(1),
             dispatches: Cell::new(0),
             submits: Cell::new(0),
+            transfers: Cell::new(Transfers::default()),
         })
     }
 
@@ -199,6 +211,23 @@ impl GpuBackend {
 
     pub fn submit_count(&self) -> u64 {
         self.submits.get()
+    }
+
+    /// Reads, writes and their bytes since creation (benchmarks report them per update).
+    pub fn transfers(&self) -> Transfers {
+        self.transfers.get()
+    }
+
+    fn count_transfer(&self, read: bool, bytes: u64) {
+        let mut t = self.transfers.get();
+        if read {
+            t.reads += 1;
+            t.bytes_down += bytes;
+        } else {
+            t.writes += 1;
+            t.bytes_up += bytes;
+        }
+        self.transfers.set(t);
     }
 
     fn new_id(&self) -> u64 {
@@ -405,6 +434,7 @@ impl Backend for GpuBackend {
         // queue.write_buffer lands before the *next* submission, so earlier recorded work that
         // may read this buffer must be submitted first to keep program order.
         self.submit_pending(None);
+        self.count_transfer(false, (data.len() * 4) as u64);
         self.queue.write_buffer(&t.storage.buffer, (t.offset * 4) as u64, bytemuck::cast_slice(data));
     }
 
@@ -413,6 +443,7 @@ impl Backend for GpuBackend {
         if bytes == 0 {
             return Vec::new();
         }
+        self.count_transfer(true, bytes);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: bytes,
