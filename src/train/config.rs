@@ -2,6 +2,8 @@
 //! the paper's for the chosen algorithm and environment. Every key is documented in README.md.
 
 use anyhow::{anyhow, bail, Context, Result};
+use std::path::Path;
+
 use serde::{Deserialize, Serialize};
 
 use crate::algo::{self, ActingDevice, AgentConfig, CellName, Encoder};
@@ -105,7 +107,8 @@ impl Config {
     }
 
     /// Defaults for `algo`/`env`, then a TOML file, then `key=value` overrides, in that order.
-    /// The file may set `algo` and `env` itself.
+    /// The file may set `algo` and `env` itself. Every error is one line naming the file or the
+    /// `--set`, the key, what it must be and what it got.
     pub fn resolve(
         algo: Option<&str>,
         env: Option<&str>,
@@ -115,33 +118,43 @@ impl Config {
         let file_table: toml::Table = match file {
             Some(p) => {
                 let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
-                text.parse::<toml::Table>().map_err(|e| anyhow!("{}: {e}", p.display()))?
+                text.parse::<toml::Table>().map_err(|e| toml_error(&p.display().to_string(), &text, &e))?
             }
             None => toml::Table::new(),
         };
+        let file_name = file.map(|p| p.display().to_string()).unwrap_or_default();
         let pick = |key: &str, cli: Option<&str>| -> Result<String> {
             if let Some(v) = cli {
                 return Ok(v.to_string());
             }
             match file_table.get(key) {
                 Some(toml::Value::String(s)) => Ok(s.clone()),
-                Some(v) => bail!("config key '{key}' must be a string, got {v}"),
+                Some(v) => bail!("{file_name}: config key '{key}' must be a string, got {v}"),
                 None => bail!("no {key} given: pass --{key} or set '{key}' in the config file"),
             }
         };
         let (algo, env) = (pick("algo", algo)?, pick("env", env)?);
-        let base = Config::paper(&algo, &env)?;
-        let mut table = toml::Table::try_from(&base)?;
-        let valid: Vec<String> = table.keys().cloned().collect();
+        let base = Config::paper(&algo, &env).map_err(|e| match file {
+            Some(p) => anyhow!("{}: {e:#}", p.display()),
+            None => e,
+        })?;
+        let base_table = toml::Table::try_from(&base)?;
+        let mut table = base_table.clone();
+        // the optional keys are left out of the serialized defaults while off
+        let mut valid: Vec<String> = table.keys().cloned().chain(OPTIONAL_KEYS.map(String::from)).collect();
+        valid.sort();
         let check = |key: &str| -> Result<()> {
             if !valid.iter().any(|k| k == key) {
                 bail!("unknown config key '{key}'; valid keys: {}", valid.join(", "));
             }
             Ok(())
         };
+        // the file a value came from, for the error messages
+        let mut origin: std::collections::BTreeMap<String, String> = Default::default();
         for (k, v) in file_table {
-            check(&k)?;
+            check(&k).map_err(|e| anyhow!("{file_name}: {e}"))?;
             if k != "algo" && k != "env" {
+                origin.insert(k.clone(), format!("{file_name}: "));
                 table.insert(k, v);
             }
         }
@@ -158,47 +171,107 @@ impl Config {
                 .ok()
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or_else(|| toml::Value::String(v.trim().to_string()));
+            origin.remove(k); // an error then names the key the user typed, no file
             table.insert(k.to_string(), value);
         }
         // optional keys set to "none" turn off
-        for k in ["encoder_lr", "grad_clip"] {
+        for k in OPTIONAL_KEYS {
             if table.get(k).and_then(|v| v.as_str()) == Some("none") {
                 table.remove(k);
             }
         }
-        let cfg: Config = toml::Value::Table(table)
-            .try_into()
-            .map_err(|e: toml::de::Error| anyhow!("invalid config: {}", e.message()))?;
-        cfg.validate()?;
+        // integer keys accept integral floats (`buffer_capacity = 1e6`)
+        for (k, v) in table.iter_mut() {
+            if let (Some(toml::Value::Integer(_)), toml::Value::Float(f)) = (base_table.get(k), &*v) {
+                if f.is_finite() && f.fract() == 0.0 && f.abs() < 9.0e15 {
+                    *v = toml::Value::Integer(*f as i64);
+                }
+            }
+        }
+        let from = |k: &str| origin.get(k).cloned().unwrap_or_default();
+        let cfg: Config = match toml::Value::Table(table.clone()).try_into() {
+            Ok(c) => c,
+            Err(e) => {
+                let e: toml::de::Error = e;
+                // find the key at fault: the defaults with that one value replaced fail too
+                for (k, v) in &table {
+                    let mut one = base_table.clone();
+                    one.insert(k.clone(), v.clone());
+                    if toml::Value::Table(one).try_into::<Config>().is_err() {
+                        bail!("{}config key '{k}' must be {}, got {}", from(k), expected(k), show(v));
+                    }
+                }
+                bail!("invalid config: {}", e.message());
+            }
+        };
+        if let Some((k, got)) = cfg.invalid() {
+            bail!("{}config key '{k}' must be {}, got {got}", from(k), expected(k));
+        }
+        cfg.device.parse::<crate::backend::DeviceChoice>().map_err(|e| anyhow!("{}{e}", from("device")))?;
         Ok(cfg)
     }
 
+    /// The config of the run in `dir` (its `config.toml`); a folder that is no run is an error
+    /// saying so.
+    pub fn of_run(dir: &Path) -> Result<Config> {
+        if !dir.exists() {
+            bail!("{}: no such run directory", dir.display());
+        }
+        if !dir.is_dir() {
+            bail!("{}: a file, not a run directory", dir.display());
+        }
+        let file = dir.join("config.toml");
+        if dir.join("manifest.json").is_file() {
+            let run = dir.parent().and_then(Path::parent).unwrap_or(dir);
+            bail!("{}: a checkpoint, not a run directory; pass the run directory {}", dir.display(), run.display());
+        }
+        if !file.is_file() {
+            bail!("{}: not a run directory (no config.toml)", dir.display());
+        }
+        Config::resolve(None, None, Some(&file), &[])
+    }
+
     pub fn validate(&self) -> Result<()> {
-        let pos = |name: &str, v: f64| {
-            if v > 0.0 {
-                Ok(())
-            } else {
-                Err(anyhow!("config key '{name}' must be positive, got {v}"))
-            }
-        };
-        pos("steps", self.steps as f64)?;
-        pos("batch_size", self.batch_size as f64)?;
-        pos("buffer_capacity", self.buffer_capacity as f64)?;
-        pos("eval_every", self.eval_every as f64)?;
-        pos("lr", self.lr)?;
-        pos("rnn_hidden", self.rnn_hidden as f64)?;
-        pos("rnn_layers", self.rnn_layers as f64)?;
-        if !(0.0..=1.0).contains(&self.gamma) {
-            bail!("config key 'gamma' must be in [0, 1], got {}", self.gamma);
-        }
-        if !(0.0..=1.0).contains(&self.polyak) {
-            bail!("config key 'polyak' must be in [0, 1], got {}", self.polyak);
-        }
-        if self.mlp_hidden.is_empty() {
-            bail!("config key 'mlp_hidden' needs at least one layer size");
+        if let Some((k, got)) = self.invalid() {
+            bail!("config key '{k}' must be {}, got {got}", expected(k));
         }
         self.device.parse::<crate::backend::DeviceChoice>()?;
         Ok(())
+    }
+
+    /// The first key whose value is out of its range, with the value.
+    fn invalid(&self) -> Option<(&'static str, String)> {
+        let ints: [(&'static str, u64); 8] = [
+            ("steps", self.steps),
+            ("batch_size", self.batch_size as u64),
+            ("buffer_capacity", self.buffer_capacity as u64),
+            ("eval_every", self.eval_every),
+            ("eval_episodes", self.eval_episodes as u64),
+            ("rnn_layers", self.rnn_layers as u64),
+            ("rnn_hidden", self.rnn_hidden as u64),
+            ("policy_delay", self.policy_delay),
+        ];
+        if let Some((k, v)) = ints.into_iter().find(|(_, v)| *v == 0) {
+            return Some((k, v.to_string()));
+        }
+        if self.mlp_hidden.is_empty() || self.mlp_hidden.contains(&0) {
+            return Some(("mlp_hidden", format!("{:?}", self.mlp_hidden)));
+        }
+        let positive: fn(f64) -> bool = |v| v.is_finite() && v > 0.0;
+        let non_negative: fn(f64) -> bool = |v| v.is_finite() && v >= 0.0;
+        let unit: fn(f64) -> bool = |v| (0.0..=1.0).contains(&v);
+        let floats: [RangeCheck; 9] = [
+            ("gamma", Some(self.gamma), unit),
+            ("polyak", Some(self.polyak), unit),
+            ("lr", Some(self.lr), positive),
+            ("encoder_lr", self.encoder_lr, positive),
+            ("alpha_init", Some(self.alpha_init), positive),
+            ("grad_clip", self.grad_clip, positive),
+            ("exploration_noise", Some(self.exploration_noise), non_negative),
+            ("target_noise", Some(self.target_noise), non_negative),
+            ("target_noise_clip", Some(self.target_noise_clip), non_negative),
+        ];
+        floats.into_iter().find_map(|(k, v, ok)| v.filter(|&v| !ok(v)).map(|v| (k, v.to_string())))
     }
 
     pub fn agent(&self) -> Result<AgentConfig> {
@@ -228,5 +301,53 @@ impl Config {
 
     pub fn to_toml(&self) -> String {
         toml::to_string(self).unwrap_or_default()
+    }
+}
+
+/// A float key, its value (None: off) and its valid range.
+type RangeCheck = (&'static str, Option<f64>, fn(f64) -> bool);
+
+/// Keys that may be absent (off); `--set key=none` turns them off again.
+const OPTIONAL_KEYS: [&str; 2] = ["encoder_lr", "grad_clip"];
+
+/// What a key's value must be, for error messages.
+fn expected(key: &str) -> &'static str {
+    match key {
+        "steps" | "batch_size" | "buffer_capacity" | "eval_every" | "eval_episodes" | "rnn_layers" | "rnn_hidden"
+        | "policy_delay" => "a positive integer",
+        "seed" | "warmup_steps" | "checkpoint_every" => "an integer >= 0",
+        "device" => "one of \"auto\", \"gpu\", \"cpu\", \"software\"",
+        "acting_device" => "one of \"auto\", \"train\", \"cpu\"",
+        "episode_sampling" => "one of \"uniform\", \"length\"",
+        "cell" => "one of \"lstm\", \"gru\", \"vrnn\"",
+        "mlp_hidden" => "a non-empty list of positive integers (e.g. [256, 256])",
+        "gamma" | "polyak" => "a number in [0, 1]",
+        "lr" | "alpha_init" => "a positive number",
+        "encoder_lr" | "grad_clip" => "a positive number or \"none\" (off)",
+        "exploration_noise" | "target_noise" | "target_noise_clip" => "a number >= 0",
+        "autotune_alpha" | "prev_action" | "masked_alpha_loss" => "true or false",
+        _ => "a valid value (README, Config keys)",
+    }
+}
+
+/// A TOML value as it would be written in the file.
+fn show(v: &toml::Value) -> String {
+    match v {
+        toml::Value::String(s) => format!("{s:?}"),
+        o => o.to_string(),
+    }
+}
+
+/// A TOML syntax error as one line: file, line, column, message.
+fn toml_error(file: &str, text: &str, e: &toml::de::Error) -> anyhow::Error {
+    let msg = e.message().trim().replace('\n', " ");
+    match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let col = before.rsplit('\n').next().map(|l| l.chars().count()).unwrap_or(0) + 1;
+            anyhow!("{file}: line {line}, column {col}: {msg} (not valid TOML)")
+        }
+        None => anyhow!("{file}: {msg} (not valid TOML)"),
     }
 }
