@@ -204,6 +204,7 @@ fn train(
     let cfg = rocp_gpu::train::Config::resolve(algo.as_deref(), env.as_deref(), config.as_deref(), &sets)?;
     let out =
         out.unwrap_or_else(|| std::path::PathBuf::from(format!("runs/{}/{}/seed-{}", cfg.env, cfg.algo, cfg.seed)));
+    rocp_gpu::train::checkpoint::ensure_no_run(&out)?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let outcome = on_device(
         &cfg.device,
@@ -237,7 +238,7 @@ fn on_device<T>(
 }
 
 fn resume(dir: &std::path::Path, device: Option<String>) -> anyhow::Result<()> {
-    let cfg = rocp_gpu::train::Config::resolve(None, None, Some(&dir.join("config.toml")), &[])?;
+    let cfg = rocp_gpu::train::Config::of_run(dir)?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dev = device.unwrap_or(cfg.device.clone());
     let outcome =

@@ -171,7 +171,15 @@ pub fn metadata_named(path: &Path, name: &str) -> Result<BTreeMap<String, String
 
 /// `rocp-gpu export csv RUN_DIR`: one CSV per channel (`train_episode.csv`, `eval.csv`, ...).
 pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>> {
-    let (msgs, _) = read(&run_dir.join("metrics.mcap"))?;
+    if !run_dir.is_dir() {
+        let what = if run_dir.exists() { "a file, not a run directory" } else { "no such run directory" };
+        bail!("{}: {what}", run_dir.display());
+    }
+    let path = run_dir.join("metrics.mcap");
+    if !path.is_file() {
+        bail!("{}: not a run directory (no metrics.mcap)", run_dir.display());
+    }
+    let (msgs, _) = read(&path)?;
     let mut written = Vec::new();
     for (topic, fields) in CHANNELS {
         let cols: Vec<&str> = ["step", "wall_s"].iter().chain(fields.iter()).copied().collect();

@@ -78,7 +78,8 @@ fn list(run_dir: &Path) -> Result<Vec<PathBuf>> {
 pub fn verify(ckpt: &Path) -> Result<u64> {
     let text = std::fs::read_to_string(ckpt.join("manifest.json"))
         .map_err(|_| anyhow!("{}: no manifest (incomplete checkpoint)", ckpt.display()))?;
-    let m: Manifest = serde_json::from_str(&text).map_err(|e| anyhow!("{}: corrupt manifest: {e}", ckpt.display()))?;
+    let m: Manifest =
+        serde_json::from_str(&text).map_err(|e| anyhow!("{}: manifest.json is corrupt: {e}", ckpt.display()))?;
     for (name, hash) in &m.files {
         let bytes = std::fs::read(ckpt.join(name)).map_err(|_| anyhow!("{}: missing {name}", ckpt.display()))?;
         if format!("{:016x}", fnv1a(&bytes)) != *hash {
@@ -88,17 +89,45 @@ pub fn verify(ckpt: &Path) -> Result<u64> {
     Ok(m.step)
 }
 
-/// The newest valid checkpoint of a run; invalid newer ones are reported on stderr and skipped.
+/// The newest valid checkpoint of a run, to resume from; invalid newer ones are reported on
+/// stderr and skipped.
 pub fn latest_valid(run_dir: &Path) -> Result<(PathBuf, u64)> {
+    latest_valid_for(run_dir, "to resume from")
+}
+
+/// [`latest_valid`], with the errors speaking of `purpose` ("to evaluate", "to resume from"):
+/// `RUN: no checkpoint to evaluate`. When none is valid, the error line holds every reason.
+pub fn latest_valid_for(run_dir: &Path, purpose: &str) -> Result<(PathBuf, u64)> {
     let all = list(run_dir)?;
     if all.is_empty() {
-        bail!("{}: no checkpoints to resume from", run_dir.display());
+        bail!("{}: no checkpoint {purpose} (checkpoints/ holds none)", run_dir.display());
     }
+    let mut skipped = Vec::new();
     for c in all.iter().rev() {
         match verify(c) {
-            Ok(step) => return Ok((c.clone(), step)),
-            Err(e) => eprintln!("warning: skipping checkpoint: {e}"),
+            Ok(step) => {
+                for e in &skipped {
+                    eprintln!("warning: skipping checkpoint: {e}");
+                }
+                return Ok((c.clone(), step));
+            }
+            Err(e) => skipped.push(format!("{e:#}")),
         }
     }
-    bail!("{}: every checkpoint is corrupt", run_dir.display())
+    bail!("{}: no valid checkpoint {purpose}, every checkpoint is corrupt: {}", run_dir.display(), skipped.join("; "))
+}
+
+/// Refuse to start a fresh run in a folder that already holds one (its config, metrics and
+/// checkpoints would be overwritten or mixed with the new run's).
+pub fn ensure_no_run(dir: &Path) -> Result<()> {
+    if dir.is_file() {
+        bail!("--out {} is a file, not a run directory", dir.display());
+    }
+    if ["config.toml", "metrics.mcap", "checkpoints"].iter().any(|f| dir.join(f).exists()) {
+        bail!(
+            "{d} already holds a run; continue it with `rocp-gpu train --resume {d}`, or pick another --out",
+            d = dir.display()
+        );
+    }
+    Ok(())
 }

@@ -37,8 +37,19 @@ pub fn eval_checkpoint<B: Backend>(
     seed: u64,
     record: Option<&Path>,
 ) -> Result<EvalSummary> {
-    let cfg = Config::resolve(None, None, Some(&run_dir.join("config.toml")), &[])?;
-    let (ckpt, step) = checkpoint::latest_valid(run_dir)?;
+    let cfg = Config::of_run(run_dir)?;
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    if let Some(p) = record.filter(|p| p.exists()) {
+        let name = p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let ckpt = p.components().any(|c| c.as_os_str() == "checkpoints");
+        anyhow::ensure!(
+            !(name == "metrics.mcap" || name == "config.toml" || ckpt),
+            "--record {}: refusing to overwrite a run's file; record to a new file (e.g. {})",
+            p.display(),
+            run_dir.join("eval.mcap").display()
+        );
+    }
+    let (ckpt, step) = checkpoint::latest_valid_for(run_dir, "to evaluate")?;
     let mut env = rocp_envs::make(&cfg.env, seed).map_err(|e| anyhow!("{e}"))?;
     let spec = env.spec().clone();
     let acfg = cfg.agent()?;
