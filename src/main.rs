@@ -360,6 +360,7 @@ fn parse_cell(s: &str) -> anyhow::Result<rocp_gpu::backend::Cell> {
 }
 
 fn main() -> ExitCode {
+    rocp_gpu::store::ignore_file_size_signal();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

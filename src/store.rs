@@ -9,6 +9,18 @@ use anyhow::{anyhow, bail, Context, Result};
 use crate::backend::{Backend, Scalar, TensorView};
 use crate::nn::Params;
 
+/// Ignore SIGXFSZ, whose default action kills the process when a write passes the file-size
+/// limit (`ulimit -f`, RLIMIT_FSIZE): the write then fails with EFBIG and is reported like a full
+/// disk, naming the file, and the previous checkpoint stays. Called first thing in `main`.
+pub fn ignore_file_size_signal() {
+    #[cfg(unix)]
+    // SAFETY: installs the SIG_IGN disposition for one signal, before any other thread exists;
+    // no handler code runs.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
+}
+
 /// FNV-1a, 64 bit: enough to catch truncated or corrupt files.
 pub fn fnv1a(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -29,9 +41,17 @@ pub fn write_arrays(path: &Path, arrays: &[(&str, Vec<f64>)], meta: BTreeMap<Str
         .iter()
         .map(|(n, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), b)?)))
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-    safetensors::serialize_to_file(views, Some(meta.into_iter().collect()), path)
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    safetensors::serialize_to_file(views, Some(meta.into_iter().collect()), path).map_err(|e| write_error(path, e))
+}
+
+/// A failed safetensors write as `writing PATH: OS error` (the OS error said once).
+pub fn write_error(path: &Path, e: safetensors::SafeTensorError) -> anyhow::Error {
+    match e {
+        safetensors::SafeTensorError::IoError(io) => {
+            anyhow::Error::new(io).context(format!("writing {}", path.display()))
+        }
+        other => anyhow!("writing {}: {other}", path.display()),
+    }
 }
 
 /// Read a file written by [`write_arrays`]: arrays by name and the metadata.

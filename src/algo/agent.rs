@@ -15,7 +15,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 
 use super::{AgentConfig, Encoder, Rule};
 use crate::backend::{Act, Backend, Binary, Scalar, TensorView};
@@ -737,7 +737,8 @@ impl<B: Backend> Agent<B> {
         if let Some(e) = &self.shared {
             e.ps.save_module(be, 0, "", &dir.join("summarizer.safetensors"))?;
         }
-        std::fs::write(dir.join("agent.json"), self.scalars().to_string())?;
+        let json = dir.join("agent.json");
+        std::fs::write(&json, self.scalars().to_string()).with_context(|| format!("writing {}", json.display()))?;
         Ok(())
     }
 

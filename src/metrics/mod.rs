@@ -55,18 +55,22 @@ impl MetricsWriter {
     /// Create `path` and write the run's metadata (`name` = "run").
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<MetricsWriter> {
         let f = File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut w = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .profile("")
-            .library(concat!("rocp-gpu ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(f))?;
-        let mut channels = BTreeMap::new();
-        for (topic, fields) in CHANNELS {
-            let sid = w.add_schema(topic.trim_start_matches('/'), "jsonschema", schema(fields).as_bytes())?;
-            let cid = w.add_channel(sid, topic, "json", &BTreeMap::new())?;
-            channels.insert(*topic, cid);
-        }
-        w.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata })?;
+        let start = || -> Result<_> {
+            let mut w = mcap::WriteOptions::new()
+                .compression(Some(mcap::Compression::Zstd))
+                .profile("")
+                .library(concat!("rocp-gpu ", env!("CARGO_PKG_VERSION")))
+                .create(BufWriter::new(f))?;
+            let mut channels = BTreeMap::new();
+            for (topic, fields) in CHANNELS {
+                let sid = w.add_schema(topic.trim_start_matches('/'), "jsonschema", schema(fields).as_bytes())?;
+                let cid = w.add_channel(sid, topic, "json", &BTreeMap::new())?;
+                channels.insert(*topic, cid);
+            }
+            w.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata })?;
+            Ok((w, channels))
+        };
+        let (w, channels) = start().with_context(|| format!("writing {}", path.display()))?;
         Ok(MetricsWriter { w: Some(w), channels, seq: 0, path: path.to_path_buf() })
     }
 
@@ -85,20 +89,26 @@ impl MetricsWriter {
         self.seq += 1;
         let t = now_ns();
         let header = mcap::records::MessageHeader { channel_id: cid, sequence: self.seq, log_time: t, publish_time: t };
-        self.w.as_mut().expect("writer open").write_to_known_channel(&header, data.as_bytes())?;
+        let path = &self.path;
+        self.w
+            .as_mut()
+            .expect("writer open")
+            .write_to_known_channel(&header, data.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
         Ok(())
     }
 
     /// Close the current chunk and flush it to disk.
     pub fn flush(&mut self) -> Result<()> {
-        self.w.as_mut().expect("writer open").flush()?;
+        let path = &self.path;
+        self.w.as_mut().expect("writer open").flush().with_context(|| format!("writing {}", path.display()))?;
         Ok(())
     }
 
     /// Write the summary and footer.
     pub fn finish(mut self) -> Result<()> {
         if let Some(mut w) = self.w.take() {
-            w.finish()?;
+            w.finish().with_context(|| format!("writing {}", self.path.display()))?;
         }
         Ok(())
     }

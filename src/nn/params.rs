@@ -177,7 +177,10 @@ impl<B: Backend> Params<B> {
             })
             .collect::<Result<_, safetensors::SafeTensorError>>()?;
         let tmp = path.with_extension("safetensors.tmp");
-        safetensors::serialize_to_file(views, None, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
+        if let Err(e) = safetensors::serialize_to_file(views, None, &tmp) {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(crate::store::write_error(&tmp, e));
+        }
         std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
         Ok(())
     }

@@ -29,18 +29,23 @@ struct Manifest {
 }
 
 /// Finish a checkpoint written into `tmp`: hash its files, write the manifest, move it into
-/// place as `checkpoints/step-N`, and keep the two newest.
+/// place as `checkpoints/step-N`, and keep the two newest. Until the rename, the checkpoint is
+/// a folder `latest_valid` never looks at; an error on the way (a full disk, a file-size limit)
+/// leaves the previous checkpoints as they were.
 pub fn commit(run_dir: &Path, tmp: &Path, step: u64) -> Result<PathBuf> {
     let mut files = BTreeMap::new();
-    for e in std::fs::read_dir(tmp)? {
+    for e in std::fs::read_dir(tmp).with_context(|| format!("reading {}", tmp.display()))? {
         let p = e?.path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
-        files.insert(name, format!("{:016x}", fnv1a(&std::fs::read(&p)?)));
+        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        files.insert(name, format!("{:016x}", fnv1a(&bytes)));
     }
-    std::fs::write(tmp.join("manifest.json"), serde_json::to_string_pretty(&Manifest { step, files })?)?;
+    let manifest = tmp.join("manifest.json");
+    std::fs::write(&manifest, serde_json::to_string_pretty(&Manifest { step, files })?)
+        .with_context(|| format!("writing {}", manifest.display()))?;
     let dst = run_dir.join("checkpoints").join(format!("step-{step:010}"));
     if dst.exists() {
-        std::fs::remove_dir_all(&dst)?;
+        std::fs::remove_dir_all(&dst).with_context(|| format!("removing {}", dst.display()))?;
     }
     std::fs::rename(tmp, &dst).with_context(|| format!("moving checkpoint to {}", dst.display()))?;
     let mut all = list(run_dir)?;
@@ -51,14 +56,40 @@ pub fn commit(run_dir: &Path, tmp: &Path, step: u64) -> Result<PathBuf> {
     Ok(dst)
 }
 
+/// The temporary folder of a checkpoint being written (`checkpoints/incomplete`). It is
+/// removed when dropped, unless [`commit`] moved it into place first: a write that fails
+/// leaves nothing behind. Derefs to its path.
+pub struct Pending(PathBuf);
+
+impl std::ops::Deref for Pending {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Pending {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Pending {
+    fn drop(&mut self) {
+        if self.0.exists() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
 /// A fresh temporary folder for the next checkpoint.
-pub fn begin(run_dir: &Path) -> Result<PathBuf> {
+pub fn begin(run_dir: &Path) -> Result<Pending> {
     let tmp = run_dir.join("checkpoints").join("incomplete");
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
     }
-    std::fs::create_dir_all(&tmp)?;
-    Ok(tmp)
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    Ok(Pending(tmp))
 }
 
 fn list(run_dir: &Path) -> Result<Vec<PathBuf>> {
@@ -66,7 +97,8 @@ fn list(run_dir: &Path) -> Result<Vec<PathBuf>> {
     if !dir.exists() {
         return Ok(Vec::new());
     }
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)?
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.file_name().map(|n| n.to_string_lossy().starts_with("step-")).unwrap_or(false))
         .collect();
