@@ -17,10 +17,19 @@ fn every_paper_config_resolves() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
     let mut n = 0;
     for env_dir in std::fs::read_dir(&dir).unwrap() {
-        for f in std::fs::read_dir(env_dir.unwrap().path()).unwrap() {
+        let env_dir = env_dir.unwrap().path();
+        // configs/quickstart: the README's small runs, named by algorithm and env
+        let quickstart = env_dir.file_name().unwrap() == "quickstart";
+        for f in std::fs::read_dir(&env_dir).unwrap() {
             let p = f.unwrap().path();
             let c = Config::resolve(None, None, Some(&p), &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-            assert_eq!(p.parent().unwrap().file_name().unwrap().to_str().unwrap(), c.env, "{}", p.display());
+            if quickstart {
+                let name = p.file_stem().unwrap().to_str().unwrap();
+                assert_eq!(name, format!("{}-{}", c.algo, c.env), "{}", p.display());
+                assert!(c.steps <= 20_000, "{}: a quick start", p.display());
+                continue;
+            }
+            assert_eq!(env_dir.file_name().unwrap().to_str().unwrap(), c.env, "{}", p.display());
             n += 1;
         }
     }
