@@ -40,10 +40,13 @@ pub fn eval_checkpoint<B: Backend>(
     let cfg = Config::of_run(run_dir)?;
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     if let Some(p) = record.filter(|p| p.exists()) {
-        let name = p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        let ckpt = p.components().any(|c| c.as_os_str() == "checkpoints");
+        // any run's metrics, this run's config and checkpoints
+        let of_run = |f: &str| match (p.canonicalize(), run_dir.join(f).canonicalize()) {
+            (Ok(a), Ok(b)) => a.starts_with(b),
+            _ => false,
+        };
         anyhow::ensure!(
-            !(name == "metrics.mcap" || name == "config.toml" || ckpt),
+            !(p.file_name() == Some("metrics.mcap".as_ref()) || of_run("config.toml") || of_run("checkpoints")),
             "--record {}: refusing to overwrite a run's file; record to a new file (e.g. {})",
             p.display(),
             run_dir.join("eval.mcap").display()
