@@ -1,9 +1,9 @@
 //! Run configuration: one flat table of keys (TOML file, `--set key=value`), whose defaults are
 //! the paper's for the chosen algorithm and environment. Every key is documented in README.md.
 
-use anyhow::{anyhow, bail, Context, Result};
 use std::path::Path;
 
+use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::{self, ActingDevice, AgentConfig, CellName, Encoder};
@@ -107,8 +107,8 @@ impl Config {
     }
 
     /// Defaults for `algo`/`env`, then a TOML file, then `key=value` overrides, in that order.
-    /// The file may set `algo` and `env` itself. Every error is one line naming the file or the
-    /// `--set`, the key, what it must be and what it got.
+    /// The file may set `algo` and `env` itself. Every error is one line naming the file (when the
+    /// value came from one), the key, what it must be and what it got.
     pub fn resolve(
         algo: Option<&str>,
         env: Option<&str>,
