@@ -11,7 +11,6 @@ use std::collections::BTreeMap;
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
 
 const BIN: &str = env!("CARGO_BIN_EXE_rocp-gpu");
 
@@ -22,44 +21,23 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
-/// The tiny run the cases point at (SAC on pendulum, 400 steps, checkpoints at 200 and 400),
-/// made once per test process; cases that damage it work on a copy.
-fn fixture() -> &'static Path {
-    static RUN: OnceLock<PathBuf> = OnceLock::new();
-    RUN.get_or_init(|| {
-        let run = tmp("fixture").join("run");
-        let out = Command::new(BIN)
-            .args(["train", "--algo", "sac", "--env", "pendulum", "--steps", "400", "--device", "cpu"])
-            .args(["--set", "eval_every=200", "--set", "eval_episodes=2", "--set", "warmup_steps=100"])
-            .args(["--set", "checkpoint_every=200", "--set", "mlp_hidden=[8]", "--set", "buffer_capacity=1000"])
-            .arg("--out")
-            .arg(&run)
-            .output()
-            .unwrap();
-        assert!(out.status.success(), "fixture run failed: {}", String::from_utf8_lossy(&out.stderr));
-        for step in [200, 400] {
-            assert!(run.join(format!("checkpoints/step-{step:010}/manifest.json")).is_file());
-        }
-        run
-    })
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &to.join(e.file_name()));
-        } else {
-            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
-        }
+/// A tiny run in `dir/run` for the cases to point at: SAC on pendulum, 400 steps, checkpoints at
+/// 200 and 400 (about 0.2 s).
+fn tiny_run(dir: &Path) -> PathBuf {
+    let run = dir.join("run");
+    let out = Command::new(BIN)
+        .args(["train", "--algo", "sac", "--env", "pendulum", "--steps", "400", "--device", "cpu"])
+        .args(["--set", "eval_every=200", "--set", "eval_episodes=2", "--set", "warmup_steps=100"])
+        .args(["--set", "checkpoint_every=200", "--set", "mlp_hidden=[8]", "--set", "buffer_capacity=1000"])
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "the tiny run failed: {}", String::from_utf8_lossy(&out.stderr));
+    for step in [200, 400] {
+        assert!(run.join(format!("checkpoints/step-{step:010}/manifest.json")).is_file());
     }
-}
-
-fn copy_of_fixture(name: &str) -> PathBuf {
-    let d = tmp(name).join("run");
-    copy_dir(fixture(), &d);
-    d
+    run
 }
 
 /// Every file under `dir` (relative path) with its hash: any change, addition or removal shows.
@@ -261,31 +239,32 @@ fn folders_that_are_no_run() {
     );
     assert!(!d.join("rep").exists());
     // a run that has no checkpoint yet: eval speaks of evaluating, resume of resuming
+    let run = tiny_run(&d);
     let young = d.join("young");
     std::fs::create_dir_all(&young).unwrap();
-    std::fs::copy(fixture().join("config.toml"), young.join("config.toml")).unwrap();
+    std::fs::copy(run.join("config.toml"), young.join("config.toml")).unwrap();
     let before = hashes(&young);
     let s = young.display().to_string();
     fails_naming(&["eval", "--checkpoint", &s, "--device", "cpu"], &["no checkpoint to evaluate"]);
     fails_naming(&["train", "--resume", &s, "--device", "cpu"], &["no checkpoint to resume from"]);
     assert_eq!(before, hashes(&young));
     // a checkpoint folder given for its run
-    let ckpt = fixture().join("checkpoints").join("step-0000000400");
-    let before = hashes(fixture());
+    let ckpt = run.join("checkpoints").join("step-0000000400");
+    let before = hashes(&run);
     fails_naming(
         &["eval", "--checkpoint", &ckpt.display().to_string(), "--device", "cpu"],
-        &["a checkpoint, not a run directory", &fixture().display().to_string()],
+        &["a checkpoint, not a run directory", &run.display().to_string()],
     );
-    assert_eq!(before, hashes(fixture()));
+    assert_eq!(before, hashes(&run));
     let _ = std::fs::remove_dir_all(&d);
 }
 
 #[test]
 fn an_existing_run_is_never_changed_by_bad_input() {
-    let run = fixture();
+    let d = tmp("existing");
+    let run = &tiny_run(&d);
     let before = hashes(run);
     let r = run.display().to_string();
-    let d = tmp("existing");
     let bad = config_file(&d, "bad.toml", "algo = \"sac\"\nenv = \"pendulum\"\nbatch_size = 0\n");
     // a fresh run into an existing run's folder, with a bad and with a good config
     fails_naming(&["train", "--config", &bad, "--device", "cpu", "--out", &r], &["'batch_size'"]);
@@ -312,7 +291,7 @@ fn an_existing_run_is_never_changed_by_bad_input() {
 #[test]
 fn corrupt_checkpoints_are_errors_that_name_the_file() {
     // manifests
-    let run = copy_of_fixture("manifest");
+    let run = tiny_run(&tmp("manifest"));
     for step in [200, 400] {
         std::fs::write(run.join(format!("checkpoints/step-{step:010}/manifest.json")), "{\"step\": 4").unwrap();
     }
@@ -330,7 +309,7 @@ fn corrupt_checkpoints_are_errors_that_name_the_file() {
     let _ = std::fs::remove_dir_all(run.parent().unwrap());
 
     // safetensors: the newest truncated, the older one with a flipped byte
-    let run = copy_of_fixture("safetensors");
+    let run = tiny_run(&tmp("safetensors"));
     let newest = run.join("checkpoints/step-0000000400/replay.safetensors");
     let bytes = std::fs::read(&newest).unwrap();
     std::fs::write(&newest, &bytes[..bytes.len() / 3]).unwrap();
@@ -374,7 +353,7 @@ fn corrupt_checkpoints_are_errors_that_name_the_file() {
 /// checkpoint stays the newest valid one and no half checkpoint is left.
 #[test]
 fn a_failed_checkpoint_write_keeps_the_previous_checkpoint() {
-    let run = copy_of_fixture("fsize");
+    let run = tiny_run(&tmp("fsize"));
     // resume from step 200: the run writes metrics (a few KB) and then, at step 400, a
     // checkpoint whose replay.safetensors (about 29 KB) passes the limit
     std::fs::remove_dir_all(run.join("checkpoints/step-0000000400")).unwrap();
