@@ -239,6 +239,10 @@ fn train(
             (vec![cfg.seed], vec![d])
         }
     };
+    // a fresh run never overwrites an existing one (every seed's folder is checked first)
+    for d in &dirs {
+        rocp_gpu::train::checkpoint::ensure_no_run(d)?;
+    }
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     install_stop_handlers()?;
     let outcomes = on_device(
@@ -282,16 +286,13 @@ fn on_device<T>(
 }
 
 fn resume(dir: &std::path::Path, device: Option<String>) -> anyhow::Result<ExitCode> {
-    let cfg_path = if dir.join("config.toml").exists() {
-        dir.join("config.toml")
-    } else {
-        // the folder of a --seeds run: any seed's config names the device
-        std::fs::read_dir(dir)
-            .ok()
-            .and_then(|rd| rd.filter_map(|e| e.ok()).map(|e| e.path().join("config.toml")).find(|p| p.exists()))
-            .ok_or_else(|| anyhow::anyhow!("{}: not a run directory (no config.toml in it or its subfolders)", dir.display()))?
+    // a run folder, or the folder of a --seeds run's seed folders (any seed's config names the
+    // device); anything else gets of_run's error
+    let seed_folder = || {
+        std::fs::read_dir(dir).ok()?.filter_map(|e| e.ok()).map(|e| e.path()).find(|p| p.join("config.toml").is_file())
     };
-    let cfg = rocp_gpu::train::Config::resolve(None, None, Some(&cfg_path), &[])?;
+    let run = if dir.join("config.toml").exists() { dir.to_path_buf() } else { seed_folder().unwrap_or(dir.to_path_buf()) };
+    let cfg = rocp_gpu::train::Config::of_run(&run)?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dev = device.unwrap_or(cfg.device.clone());
     install_stop_handlers()?;
@@ -451,6 +452,7 @@ fn parse_cell(s: &str) -> anyhow::Result<rocp_gpu::backend::Cell> {
 }
 
 fn main() -> ExitCode {
+    rocp_gpu::store::ignore_file_size_signal();
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {

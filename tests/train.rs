@@ -14,8 +14,9 @@ fn cfg(algo: &str, env: &str, sets: &[&str]) -> Config {
 
 #[test]
 fn every_paper_config_resolves() {
-    // configs/ENV/ALGO.toml (the paper's experiments) and configs/SET/ENV/ALGO.toml (fidelity,
-    // quick start): every file resolves, and its folder names its env
+    // configs/ENV/ALGO.toml (the paper's experiments), configs/fidelity/ENV/ALGO.toml (the
+    // reduced runs of RESULTS.md), configs/quickstart/ALGO-ENV.toml (the README's small runs):
+    // every file resolves, and its path names its env
     fn walk(d: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
         for e in std::fs::read_dir(d).unwrap() {
             let p = e.unwrap().path();
@@ -32,9 +33,13 @@ fn every_paper_config_resolves() {
     for p in &files {
         let c = Config::resolve(None, None, Some(p), &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         let folder = p.parent().unwrap().file_name().unwrap().to_str().unwrap();
-        if folder != "quickstart" {
-            assert_eq!(folder, c.env, "{}", p.display());
+        if folder == "quickstart" {
+            let name = p.file_stem().unwrap().to_str().unwrap();
+            assert_eq!(name, format!("{}-{}", c.algo, c.env), "{}", p.display());
+            assert!(c.steps <= 20_000, "{}: a quick start", p.display());
+            continue;
         }
+        assert_eq!(folder, c.env, "{}", p.display());
         n += 1;
     }
     assert!(n >= 90, "expected one config per paper experiment, found {n}");

@@ -22,7 +22,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 
 use super::{AgentConfig, Encoder, Rule};
 use crate::backend::{Act, Backend, Binary, Blocks, Scalar, TensorView};
@@ -1105,7 +1105,8 @@ impl<B: Backend> Agent<B> {
         if let Some(e) = &self.shared {
             e.ps.save_module(be, s, "", &dir.join("summarizer.safetensors"))?;
         }
-        std::fs::write(dir.join("agent.json"), self.scalars(s).to_string())?;
+        let json = dir.join("agent.json");
+        std::fs::write(&json, self.scalars(s).to_string()).with_context(|| format!("writing {}", json.display()))?;
         Ok(())
     }
 

@@ -31,18 +31,23 @@ struct Manifest {
 }
 
 /// Finish a checkpoint written into `tmp`: hash its files, write the manifest, move it into
-/// place as `checkpoints/step-N`, and keep the two newest.
+/// place as `checkpoints/step-N`, and keep the two newest. Until the rename, the checkpoint is
+/// a folder `latest_valid` never looks at; an error on the way (a full disk, a file-size limit)
+/// leaves the previous checkpoints as they were.
 pub fn commit(run_dir: &Path, tmp: &Path, step: u64) -> Result<PathBuf> {
     let mut files = BTreeMap::new();
-    for e in std::fs::read_dir(tmp)? {
+    for e in std::fs::read_dir(tmp).with_context(|| format!("reading {}", tmp.display()))? {
         let p = e?.path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
-        files.insert(name, format!("{:016x}", fnv1a(&std::fs::read(&p)?)));
+        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        files.insert(name, format!("{:016x}", fnv1a(&bytes)));
     }
-    std::fs::write(tmp.join("manifest.json"), serde_json::to_string_pretty(&Manifest { step, files })?)?;
+    let manifest = tmp.join("manifest.json");
+    std::fs::write(&manifest, serde_json::to_string_pretty(&Manifest { step, files })?)
+        .with_context(|| format!("writing {}", manifest.display()))?;
     let dst = run_dir.join("checkpoints").join(format!("step-{step:010}"));
     if dst.exists() {
-        std::fs::remove_dir_all(&dst)?;
+        std::fs::remove_dir_all(&dst).with_context(|| format!("removing {}", dst.display()))?;
     }
     std::fs::rename(tmp, &dst).with_context(|| format!("moving checkpoint to {}", dst.display()))?;
     let mut all = list(run_dir)?;
@@ -53,14 +58,40 @@ pub fn commit(run_dir: &Path, tmp: &Path, step: u64) -> Result<PathBuf> {
     Ok(dst)
 }
 
+/// The temporary folder of a checkpoint being written (`checkpoints/incomplete`). It is
+/// removed when dropped, unless [`commit`] moved it into place first: a write that fails
+/// leaves nothing behind. Derefs to its path.
+pub struct Pending(PathBuf);
+
+impl std::ops::Deref for Pending {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Pending {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Pending {
+    fn drop(&mut self) {
+        if self.0.exists() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
 /// A fresh temporary folder for the next checkpoint.
-pub fn begin(run_dir: &Path) -> Result<PathBuf> {
+pub fn begin(run_dir: &Path) -> Result<Pending> {
     let tmp = run_dir.join("checkpoints").join("incomplete");
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
     }
-    std::fs::create_dir_all(&tmp)?;
-    Ok(tmp)
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    Ok(Pending(tmp))
 }
 
 fn list(run_dir: &Path) -> Result<Vec<PathBuf>> {
@@ -68,7 +99,8 @@ fn list(run_dir: &Path) -> Result<Vec<PathBuf>> {
     if !dir.exists() {
         return Ok(Vec::new());
     }
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)?
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.file_name().map(|n| n.to_string_lossy().starts_with("step-")).unwrap_or(false))
         .collect();
@@ -80,7 +112,8 @@ fn list(run_dir: &Path) -> Result<Vec<PathBuf>> {
 pub fn verify(ckpt: &Path) -> Result<u64> {
     let text = std::fs::read_to_string(ckpt.join("manifest.json"))
         .map_err(|_| anyhow!("{}: no manifest (incomplete checkpoint)", ckpt.display()))?;
-    let m: Manifest = serde_json::from_str(&text).map_err(|e| anyhow!("{}: corrupt manifest: {e}", ckpt.display()))?;
+    let m: Manifest =
+        serde_json::from_str(&text).map_err(|e| anyhow!("{}: manifest.json is corrupt: {e}", ckpt.display()))?;
     for (name, hash) in &m.files {
         let bytes = std::fs::read(ckpt.join(name)).map_err(|_| anyhow!("{}: missing {name}", ckpt.display()))?;
         if format!("{:016x}", fnv1a(&bytes)) != *hash {
@@ -95,32 +128,63 @@ pub fn verify(ckpt: &Path) -> Result<u64> {
 pub fn valid_steps(run_dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
     let all = list(run_dir)?;
     if all.is_empty() {
-        bail!("{}: no checkpoints to resume from", run_dir.display());
+        bail!("{}: no checkpoint to resume from (checkpoints/ holds none)", run_dir.display());
     }
-    let mut out = Vec::new();
+    let (mut out, mut skipped) = (Vec::new(), Vec::new());
     for c in all {
         match verify(&c) {
             Ok(step) => out.push((step, c)),
-            Err(e) => eprintln!("warning: skipping checkpoint: {e}"),
+            Err(e) => skipped.push(format!("{e:#}")),
         }
     }
     if out.is_empty() {
-        bail!("{}: every checkpoint is corrupt", run_dir.display());
+        bail!("{}: no valid checkpoint to resume from, every checkpoint is corrupt: {}", run_dir.display(), skipped.join("; "));
+    }
+    for e in &skipped {
+        eprintln!("warning: skipping checkpoint: {e}");
     }
     Ok(out)
 }
 
-/// The newest valid checkpoint of a run; invalid newer ones are reported on stderr and skipped.
+/// The newest valid checkpoint of a run, to resume from; invalid newer ones are reported on
+/// stderr and skipped.
 pub fn latest_valid(run_dir: &Path) -> Result<(PathBuf, u64)> {
+    latest_valid_for(run_dir, "to resume from")
+}
+
+/// [`latest_valid`], with the errors speaking of `purpose` ("to evaluate", "to resume from"):
+/// `RUN: no checkpoint to evaluate`. When none is valid, the error line holds every reason.
+pub fn latest_valid_for(run_dir: &Path, purpose: &str) -> Result<(PathBuf, u64)> {
     let all = list(run_dir)?;
     if all.is_empty() {
-        bail!("{}: no checkpoints to resume from", run_dir.display());
+        bail!("{}: no checkpoint {purpose} (checkpoints/ holds none)", run_dir.display());
     }
+    let mut skipped = Vec::new();
     for c in all.iter().rev() {
         match verify(c) {
-            Ok(step) => return Ok((c.clone(), step)),
-            Err(e) => eprintln!("warning: skipping checkpoint: {e}"),
+            Ok(step) => {
+                for e in &skipped {
+                    eprintln!("warning: skipping checkpoint: {e}");
+                }
+                return Ok((c.clone(), step));
+            }
+            Err(e) => skipped.push(format!("{e:#}")),
         }
     }
-    bail!("{}: every checkpoint is corrupt", run_dir.display())
+    bail!("{}: no valid checkpoint {purpose}, every checkpoint is corrupt: {}", run_dir.display(), skipped.join("; "))
+}
+
+/// Refuse to start a fresh run in a folder that already holds one (its config, metrics and
+/// checkpoints would be overwritten or mixed with the new run's).
+pub fn ensure_no_run(dir: &Path) -> Result<()> {
+    if dir.is_file() {
+        bail!("--out {} is a file, not a run directory", dir.display());
+    }
+    if ["config.toml", "metrics.mcap", "checkpoints"].iter().any(|f| dir.join(f).exists()) {
+        bail!(
+            "{d} already holds a run; continue it with `rocp-gpu train --resume {d}`, or pick another --out",
+            d = dir.display()
+        );
+    }
+    Ok(())
 }

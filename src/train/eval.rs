@@ -37,8 +37,22 @@ pub fn eval_checkpoint<B: Backend>(
     seed: u64,
     record: Option<&Path>,
 ) -> Result<EvalSummary> {
-    let cfg = Config::resolve(None, None, Some(&run_dir.join("config.toml")), &[])?;
-    let (ckpt, step) = checkpoint::latest_valid(run_dir)?;
+    let cfg = Config::of_run(run_dir)?;
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    if let Some(p) = record.filter(|p| p.exists()) {
+        // any run's metrics, this run's config and checkpoints
+        let of_run = |f: &str| match (p.canonicalize(), run_dir.join(f).canonicalize()) {
+            (Ok(a), Ok(b)) => a.starts_with(b),
+            _ => false,
+        };
+        anyhow::ensure!(
+            !(p.file_name() == Some("metrics.mcap".as_ref()) || of_run("config.toml") || of_run("checkpoints")),
+            "--record {}: refusing to overwrite a run's file; record to a new file (e.g. {})",
+            p.display(),
+            run_dir.join("eval.mcap").display()
+        );
+    }
+    let (ckpt, step) = checkpoint::latest_valid_for(run_dir, "to evaluate")?;
     let mut env = rocp_envs::make(&cfg.env, seed).map_err(|e| anyhow!("{e}"))?;
     let spec = env.spec().clone();
     let acfg = cfg.agent()?;

@@ -371,9 +371,12 @@ impl<B: Backend> SeedRun<B> {
             let st = self.env.step(a).map_err(|e| anyhow!("{}: replaying the open episode: {e}", ckpt.display()))?;
             self.obs = st.obs;
         }
+        // the kept messages go to a new file that replaces the old one only once it holds them
+        // all (a failed write leaves the old metrics in place)
         let path = dir.join("metrics.mcap");
+        let tmp = dir.join("metrics.mcap.tmp");
         let (old, _) = crate::metrics::read(&path).unwrap_or_default();
-        let mut m = MetricsWriter::create(&path, run_metadata(be, &self.cfg))?;
+        let mut m = MetricsWriter::create(&tmp, run_metadata(be, &self.cfg))?;
         for msg in old.iter().filter(|m| m.get("step").map(|s| s as u64 <= step).unwrap_or(false)) {
             let fields: Vec<(&str, Option<f64>)> = msg
                 .fields
@@ -384,6 +387,7 @@ impl<B: Backend> SeedRun<B> {
             m.log(&msg.topic, msg.get("step").unwrap() as u64, msg.get("wall_s").unwrap_or(0.0), &fields)?;
         }
         m.flush()?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("replacing {} with {}", path.display(), tmp.display()))?;
         eprintln!("resuming {} from {} (step {step})", dir.display(), ckpt.display());
         self.metrics = Some(m);
         Ok(())
