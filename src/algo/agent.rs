@@ -69,6 +69,10 @@ pub struct UpdateStats {
     pub entropy: Option<f64>,
 }
 
+/// One seed's SAC sample on the host: the head's output, the noise, the squashed actions and
+/// their log-probabilities.
+type Squashed = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>);
+
 /// What one seed got from a batched update.
 #[derive(Clone, Debug)]
 pub enum SeedUpdate {
@@ -80,9 +84,12 @@ pub enum SeedUpdate {
 }
 
 /// A frozen copy of one seed's acting networks, with its own recurrent state (reset per episode).
+/// A one-module summarizer of the acting copy: its layout, weights, workspace and state.
+type ActingEnc<B> = (Rnn, Params<B>, RnnWork<B>, RnnState<B>);
+
 pub struct Policy<B: Backend> {
     seed: usize,
-    enc: Option<(Rnn, Params<B>, RnnWork<B>, RnnState<B>)>,
+    enc: Option<ActingEnc<B>>,
     mlp: Mlp,
     head: Params<B>,
     work: MlpWork<B>,
@@ -622,11 +629,11 @@ impl<B: Backend> Agent<B> {
             }
             let w = &sb[s].w;
             let mut losses = vec![0.0; nq];
-            for k in 0..nq {
+            for (k, loss) in losses.iter_mut().enumerate() {
                 let md = s * nq + k;
                 for i in 0..n {
                     let e = q[md * n + i] - y[s * n + i];
-                    losses[k] += w[i] * e * e;
+                    *loss += w[i] * e * e;
                     dq[md * n + i] = 2.0 * w[i] * e;
                 }
             }
@@ -743,7 +750,7 @@ impl<B: Backend> Agent<B> {
         let out_t = self.actor.mlp.forward(be, &self.actor.ps, &cur_in, n, &self.actor.work);
         let a_next_t = self.act_next.sub(0, &[ns, n, ad]);
         // SAC: the head's output, the noise, the squashed actions and their log-probabilities
-        let mut sac: Vec<(Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>)> = Vec::new();
+        let mut sac: Vec<Squashed> = Vec::new();
         let a_dev = if rule == Rule::Sac {
             let o = host(be, &out_t);
             let mut a_all = vec![0.0; ns * n * ad];

@@ -681,7 +681,7 @@ fn prepare<B: Backend>(be: &B, cfgs: Vec<Config>, dirs: Vec<Option<PathBuf>>) ->
     if cfgs.len() > 1 && acfg.grad_clip.is_some() {
         bail!("grad_clip clips one norm per network and cannot be batched over seeds yet: train the seeds one at a time, or --set grad_clip=none");
     }
-    let spec = rocp_envs::spec_of(&cfgs[0].env).map_err(|e| anyhow!("{e}"))?.clone();
+    let spec = *rocp_envs::spec_of(&cfgs[0].env).map_err(|e| anyhow!("{e}"))?;
     let t_max = if acfg.recurrent() { spec.max_steps } else { 1 };
     let agent_seeds: Vec<u64> = cfgs.iter().map(|c| c.seed.wrapping_mul(0x9E37_79B9).wrapping_add(17)).collect();
     let agent = Agent::new_seeds(be, acfg, spec.obs_dim, spec.act_dim, t_max, cfgs[0].batch_size, &agent_seeds);
@@ -695,7 +695,7 @@ fn prepare<B: Backend>(be: &B, cfgs: Vec<Config>, dirs: Vec<Option<PathBuf>>) ->
 /// The paper's protocol over every seed in lockstep: act, store, update, evaluate, checkpoint.
 fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progress: bool) -> Result<Vec<Outcome>> {
     let cfg = runs[0].cfg.clone();
-    let spec = runs[0].env.spec().clone();
+    let spec = *runs[0].env.spec();
     let recurrent = agent.cfg.recurrent();
     let mut step = runs[0].ls.step;
     let start = Instant::now() - std::time::Duration::from_secs_f64(runs[0].ls.wall_s);
