@@ -139,7 +139,8 @@ enum EnvsWhat {
 #[derive(Subcommand)]
 enum BenchWhat {
     /// One recurrent summarizer unroll at the paper's size (B=10, T=201, 2x256), forward only
-    /// and forward+BPTT, M = 1, 2 and 5 modules, on the CPU backend and every adapter.
+    /// and forward+BPTT, M = 1, 2 and 5 modules, on the CPU backend and every adapter, with PyTorch's
+    /// LSTM timed alongside when a Python with torch is found.
     Rnn {
         #[arg(long, default_value_t = 5)]
         samples: usize,
@@ -149,9 +150,18 @@ enum BenchWhat {
         /// Only the CPU backend.
         #[arg(long)]
         cpu_only: bool,
+        /// CPU backend thread counts to time (default: 1 and every core).
+        #[arg(long, value_delimiter = ',')]
+        threads: Vec<usize>,
+        /// Python with torch to time PyTorch with, side by side (default: python3 if it imports torch).
+        #[arg(long, value_name = "PYTHON")]
+        torch: Option<String>,
+        /// Do not time PyTorch.
+        #[arg(long)]
+        no_torch: bool,
     },
     /// One gradient update of every agent at the paper's size (T=200 and, for RSAC, T=50), on
-    /// the CPU backend and every hardware adapter, against PyTorch's figures.
+    /// the CPU backend and every hardware adapter, with PyTorch timed alongside when a Python with torch is found.
     Update {
         #[arg(long, default_value_t = 3)]
         samples: usize,
@@ -170,6 +180,15 @@ enum BenchWhat {
         /// Network sizes: paper (LSTM 2x256, MLPs 256x256) or small (LSTM 1x32, MLPs 64x64)
         #[arg(long, default_value = "paper")]
         size: String,
+        /// CPU backend thread counts to time (default: 1 and every core).
+        #[arg(long, value_delimiter = ',')]
+        threads: Vec<usize>,
+        /// Python with torch to time PyTorch with, side by side (default: python3 if it imports torch).
+        #[arg(long, value_name = "PYTHON")]
+        torch: Option<String>,
+        /// Do not time PyTorch.
+        #[arg(long)]
+        no_torch: bool,
     },
     /// Acting: one action of the paper's RSAC and SAC actors and one refresh of the acting copy,
     /// training on each backend, with the actor there or on the CPU (what `acting_device = auto`
@@ -407,14 +426,18 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
         }
         Command::Bench { what } => match what {
-            BenchWhat::Rnn { samples, cells, cpu_only } => {
+            BenchWhat::Rnn { samples, cells, cpu_only, threads, torch, no_torch } => {
                 let cells = cells.iter().map(|c| parse_cell(c)).collect::<anyhow::Result<Vec<_>>>()?;
-                print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only)?));
+                let torch = bench::torch::Torch::start(&bench::torch::Choice::new(torch, no_torch))?;
+                let threads = bench::torch::thread_counts(&threads);
+                print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only, &threads, torch)?));
             }
-            BenchWhat::Update { samples, algos, software, no_cpu, seeds, size } => {
+            BenchWhat::Update { samples, algos, software, no_cpu, seeds, size, threads, torch, no_torch } => {
                 let size: bench::update::Size = size.parse()?;
-                let rows = bench::update::run(samples.max(1), &algos, software, !no_cpu, size, seeds)?;
-                print!("{}", bench::update::table(&rows, size));
+                let torch = bench::torch::Torch::start(&bench::torch::Choice::new(torch, no_torch))?;
+                let threads = bench::torch::thread_counts(&threads);
+                let rep = bench::update::run(samples.max(1), &algos, software, !no_cpu, size, seeds, &threads, torch)?;
+                print!("{}", bench::update::table(&rep, size));
             }
             BenchWhat::Act { samples } => print!("{}", bench::act::table(&bench::act::run(samples.max(1))?)),
             BenchWhat::Envs { seconds } => print!("{}", rocp_envs::bench_table(&rocp_envs::bench_envs(seconds))),

@@ -4,6 +4,7 @@
 pub mod act;
 pub mod kernels;
 pub mod rnn;
+pub mod torch;
 pub mod update;
 
 use std::time::Instant;
@@ -31,4 +32,12 @@ pub fn median_time(mut f: impl FnMut(), mut sync: impl FnMut(), samples: usize, 
         .collect();
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     times[times.len() / 2]
+}
+
+/// The 1-minute load average (`/proc/loadavg`; NaN where there is none).
+pub fn load_average() -> f64 {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .unwrap_or(f64::NAN)
 }

@@ -14,10 +14,15 @@ pub struct Row {
     pub backend: String,
     pub cell: Cell,
     pub modules: usize,
+    /// Threads of the CPU backend's pool (None: a GPU).
+    pub threads: Option<usize>,
     pub forward_ms: f64,
     pub train_ms: f64,
     /// GPU dispatches per forward unroll (None on the CPU).
     pub dispatches: Option<u64>,
+    /// PyTorch's forward and forward + backward ms at the same thread count, measured in this
+    /// run (LSTM M=1 rows).
+    pub torch_ms: Option<(f64, f64)>,
 }
 
 pub const B: usize = 10;
@@ -66,7 +71,26 @@ fn time_rnn<B2: Backend>(
     (fwd, train, dispatches)
 }
 
-pub fn run(samples: usize, cells: &[Cell], cpu_only: bool) -> Result<Vec<Row>> {
+pub struct Report {
+    pub rows: Vec<Row>,
+    /// `Torch::describe` when PyTorch was timed alongside.
+    pub torch: Option<String>,
+    pub machine: String,
+    /// Load averages (1 min) before and after.
+    pub load: (f64, f64),
+}
+
+/// Every cell at M = 1, 2, 5 on the CPU backend at each of `threads` and on every adapter; with
+/// `torch`, PyTorch's LSTM at each thread count right after (or before: the order alternates
+/// row by row) the CPU backend's LSTM M=1 row.
+pub fn run(
+    samples: usize,
+    cells: &[Cell],
+    cpu_only: bool,
+    threads: &[usize],
+    mut torch: Option<super::torch::Torch>,
+) -> Result<Report> {
+    let load0 = super::load_average();
     let mut rows = Vec::new();
     let cpu = CpuBackend::<f32>::new();
     let adapters = if cpu_only { Vec::new() } else { device::adapters() };
@@ -75,71 +99,131 @@ pub fn run(samples: usize, cells: &[Cell], cpu_only: bool) -> Result<Vec<Row>> {
         .filter(|a| a.get_info().backend != wgpu::Backend::Gl)
         .filter_map(|a| GpuBackend::new(a).map_err(|e| eprintln!("skipping adapter: {e}")).ok())
         .collect();
+    let mut flip = false;
     for &cell in cells {
         for modules in [1, 2, 5] {
-            let (f, t, _) = time_rnn(&cpu, &|| {}, &|| 0, cell, modules, samples);
-            rows.push(Row {
-                backend: cpu.describe(),
-                cell,
-                modules,
-                forward_ms: f * 1e3,
-                train_ms: t * 1e3,
-                dispatches: None,
-            });
+            for &th in threads {
+                let with_torch = cell == Cell::Lstm && modules == 1 && torch.is_some();
+                let mut torch_ms = None;
+                if with_torch && flip {
+                    torch_ms = Some(torch.as_mut().unwrap().rnn(th, samples)?);
+                }
+                let (f, t, _) =
+                    super::torch::with_threads(th, || time_rnn(&cpu, &|| {}, &|| 0, cell, modules, samples))?;
+                if with_torch && !flip {
+                    torch_ms = Some(torch.as_mut().unwrap().rnn(th, samples)?);
+                }
+                if with_torch {
+                    flip = !flip;
+                }
+                rows.push(Row {
+                    backend: format!("cpu ({})", <f32 as Scalar>::NAME),
+                    cell,
+                    modules,
+                    threads: Some(th),
+                    forward_ms: f * 1e3,
+                    train_ms: t * 1e3,
+                    dispatches: None,
+                    torch_ms,
+                });
+            }
             for g in &gpus {
                 let (f, t, d) = time_rnn(g, &|| g.sync(), &|| g.dispatch_count(), cell, modules, samples);
                 rows.push(Row {
                     backend: format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend),
                     cell,
                     modules,
+                    threads: None,
                     forward_ms: f * 1e3,
                     train_ms: t * 1e3,
                     dispatches: Some(d),
+                    torch_ms: None,
                 });
             }
         }
     }
-    Ok(rows)
+    Ok(Report {
+        rows,
+        torch: torch.as_ref().map(|t| t.describe()),
+        machine: super::torch::machine(),
+        load: (load0, super::load_average()),
+    })
 }
 
-/// PyTorch 2.15 reference on a machine like CI's (2 threads; oneDNN's fused LSTM), one 2-layer
-/// LSTM unroll of B=10, T=201: forward without grad, forward + backward (from the issue).
-pub const PYTORCH_LSTM_MS: (f64, f64) = (19.7, 91.0);
+/// PyTorch 2.15 figures recorded on another machine (the 2-core Xeon of issue 5: 2.6 GHz,
+/// 2 MB L2 per core; oneDNN's fused LSTM), one 2-layer LSTM unroll of B=10, T=201: forward
+/// without grad, forward + backward, at 1 and 2 threads. Shown when torch is not available
+/// here, never divided by.
+pub fn pytorch_recorded_ms(threads: usize) -> Option<(f64, f64)> {
+    match threads {
+        1 => Some((34.0, 137.0)),
+        2 => Some((19.7, 91.0)),
+        _ => None,
+    }
+}
 
-pub fn table(rows: &[Row]) -> String {
+pub fn table(rep: &Report) -> String {
+    let rows = &rep.rows;
     let mut s = format!(
-        "B={B}, T={T}, 2 layers x {H}, input {IN}; medians. PyTorch 2.15 (2 threads) LSTM M=1: forward {} ms, forward+backward {} ms\n",
-        PYTORCH_LSTM_MS.0, PYTORCH_LSTM_MS.1
+        "B={B}, T={T}, 2 layers x {H}, input {IN}; medians. Machine: {}; load average {:.1} before, {:.1} after\n",
+        rep.machine, rep.load.0, rep.load.1
+    );
+    match &rep.torch {
+        Some(d) => s += &format!("{d}; ratio = rocp-gpu ms / PyTorch ms (below 1: rocp-gpu is faster)\n"),
+        None => s += "PyTorch not available here (--torch PYTHON): its column shows figures recorded on another machine\n(2-core Xeon 2.6 GHz, 2 MB L2 per core, issue 5), not measured here, so no ratio is computed\n",
+    }
+    let tcol = if rep.torch.is_some() { "PyTorch ms (f/t)" } else { "PyTorch ms, recorded elsewhere (f/t)" };
+    s += &format!(
+        "| {:<34} | {:<5} | {:>2} | {:>7} | {:>10} | {:>11} | {:>w$} | {:>13} | {:>10} |\n",
+        "backend",
+        "cell",
+        "M",
+        "threads",
+        "forward ms",
+        "fwd+BPTT ms",
+        tcol,
+        "ratio (f/t)",
+        "dispatches",
+        w = tcol.len().max(16)
     );
     s += &format!(
-        "| {:<50} | {:<5} | {:>2} | {:>11} | {:>14} | {:>16} | {:>10} |\n",
-        "backend", "cell", "M", "forward ms", "fwd+BPTT ms", "vs PyTorch (f/t)", "dispatches"
-    );
-    s += &format!(
-        "|{}|{}|{}|{}|{}|{}|{}|\n",
-        "-".repeat(52),
+        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
+        "-".repeat(36),
         "-".repeat(7),
         "-".repeat(4),
+        "-".repeat(9),
+        "-".repeat(12),
         "-".repeat(13),
-        "-".repeat(16),
-        "-".repeat(18),
+        "-".repeat(tcol.len().max(16) + 2),
+        "-".repeat(15),
         "-".repeat(12)
     );
     for r in rows {
-        let vs = if r.cell == Cell::Lstm && r.modules == 1 {
-            format!("{:.2}x / {:.2}x", PYTORCH_LSTM_MS.0 / r.forward_ms, PYTORCH_LSTM_MS.1 / r.train_ms)
-        } else {
-            "-".into()
+        let lstm1 = r.cell == Cell::Lstm && r.modules == 1 && r.threads.is_some();
+        let (pt, ratio) = match (r.torch_ms, lstm1) {
+            (Some((f, t)), _) => {
+                (format!("{f:.2} / {t:.2}"), format!("{:.2} / {:.2}", r.forward_ms / f, r.train_ms / t))
+            }
+            (None, true) if rep.torch.is_none() => (
+                pytorch_recorded_ms(r.threads.unwrap())
+                    .map(|(f, t)| format!("{f} / {t} (rec.)"))
+                    .unwrap_or("-".into()),
+                "-".into(),
+            ),
+            _ => ("-".into(), "-".into()),
         };
         s += &format!(
-            "| {:<50} | {:<5} | {:>2} | {:>11.2} | {:>14.2} | {:>16} | {:>10} |\n",
+            "| {:<34} | {:<5} | {:>2} | {:>7} | {:>10.2} | {:>11.2} | {:>w$} | {:>13} | {:>10} |\n",
             r.backend,
             format!("{:?}", r.cell),
             r.modules,
+            r.threads.map(|t| t.to_string()).unwrap_or("-".into()),
             r.forward_ms,
             r.train_ms,
-            vs,
-            r.dispatches.map(|d| d.to_string()).unwrap_or("-".into())
+            pt,
+            ratio,
+            r.dispatches.map(|d| d.to_string()).unwrap_or("-".into()),
+            w = tcol.len().max(16)
         );
     }
     s

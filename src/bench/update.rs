@@ -15,7 +15,8 @@ use crate::backend::Backend;
 use crate::nn::HostRng;
 use crate::replay::Batch;
 
-/// PyTorch 2.15, 2 threads, a machine like CI's (issue 5): ms per update.
+/// PyTorch 2.15, 2 threads, recorded on another machine (issue 5's 2-core Xeon, 2.6 GHz, 2 MB
+/// L2 per core): ms per update. Shown when torch is not available here, never divided by.
 pub fn pytorch_ms(algo: &str, t: usize) -> Option<f64> {
     match (algo, t) {
         ("rsac", 200) => Some(372.0),
@@ -32,6 +33,10 @@ pub struct Row {
     pub algo: String,
     pub t: usize,
     pub backend: String,
+    /// Threads of the CPU backend's pool (None: a GPU).
+    pub threads: Option<usize>,
+    /// PyTorch's ms per update (one seed, same thread count), measured in this run.
+    pub torch_ms: Option<f64>,
     /// Seeds batched in the agent.
     pub seeds: usize,
     /// Median ms per update of all seeds together.
@@ -133,10 +138,31 @@ fn count_update(g: &GpuBackend, algo: &str, t: usize, size: Size, seeds: usize) 
     Ok(((g.dispatch_count() - d0) as f64 / calls, (g.submit_count() - s0) as f64 / calls))
 }
 
-/// `algos` (default: all) at T=200 (and RSAC at T=50) on the CPU backend and, when
-/// `wgpu_kinds` allows, on wgpu adapters (`software` includes lavapipe, which is very slow at
-/// this size).
-pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool, size: Size, seeds: usize) -> Result<Vec<Row>> {
+pub struct Report {
+    pub rows: Vec<Row>,
+    /// `Torch::describe` when PyTorch was timed alongside.
+    pub torch: Option<String>,
+    pub machine: String,
+    /// Load averages (1 min) before and after.
+    pub load: (f64, f64),
+}
+
+/// `algos` (default: all) at T=200 (and RSAC at T=50) on the CPU backend at each of `threads`
+/// and, when `wgpu_kinds` allows, on wgpu adapters (`software` includes lavapipe, which is very
+/// slow at this size). With `torch`, PyTorch's update right after (or before: the order
+/// alternates row by row) each one-seed CPU row, at the same thread count.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    samples: usize,
+    algos: &[String],
+    software: bool,
+    cpu: bool,
+    size: Size,
+    seeds: usize,
+    threads: &[usize],
+    mut torch: Option<super::torch::Torch>,
+) -> Result<Report> {
+    let load0 = super::load_average();
     let list: Vec<String> =
         if algos.is_empty() { ALGOS.iter().map(|s| s.to_string()).collect() } else { algos.to_vec() };
     let mut cases: Vec<(String, usize)> = list.iter().map(|a| (a.clone(), 200)).collect();
@@ -151,31 +177,52 @@ pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool, size: Si
     let mut rows = Vec::new();
     let cpu_be = CpuBackend::<f32>::new();
     let seeds = seeds.max(1);
+    let size_name = if size == Size::Paper { "paper" } else { "small" };
+    let mut flip = false;
     for (algo, t) in cases {
         if cpu {
-            let single = time_update(&cpu_be, &|| {}, &algo, t, size, 1, samples)?;
-            rows.push(Row {
-                algo: algo.clone(),
-                t,
-                backend: cpu_be.describe(),
-                seeds: 1,
-                ms: single,
-                single_ms: None,
-                dispatches: None,
-                submits: None,
-            });
-            if seeds > 1 {
-                let ms = time_update(&cpu_be, &|| {}, &algo, t, size, seeds, samples)?;
+            for &th in threads {
+                let mut torch_ms = None;
+                if flip {
+                    if let Some(tc) = torch.as_mut() {
+                        torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
+                    }
+                }
+                let single = super::torch::with_threads(th, || time_update(&cpu_be, &|| {}, &algo, t, size, 1, samples))??;
+                if !flip {
+                    if let Some(tc) = torch.as_mut() {
+                        torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
+                    }
+                }
+                flip = !flip;
                 rows.push(Row {
                     algo: algo.clone(),
                     t,
-                    backend: cpu_be.describe(),
-                    seeds,
-                    ms,
-                    single_ms: Some(single),
+                    backend: format!("cpu ({})", <f32 as crate::backend::Scalar>::NAME),
+                    threads: Some(th),
+                    torch_ms,
+                    seeds: 1,
+                    ms: single,
+                    single_ms: None,
                     dispatches: None,
                     submits: None,
                 });
+                if seeds > 1 {
+                    let ms =
+                        super::torch::with_threads(th, || time_update(&cpu_be, &|| {}, &algo, t, size, seeds, samples))??;
+                    rows.push(Row {
+                        algo: algo.clone(),
+                        t,
+                        backend: format!("cpu ({})", <f32 as crate::backend::Scalar>::NAME),
+                        threads: Some(th),
+                        torch_ms: None,
+                        seeds,
+                        ms,
+                        single_ms: Some(single),
+                        dispatches: None,
+                        submits: None,
+                    });
+                }
             }
         }
         for g in &gpus {
@@ -188,6 +235,8 @@ pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool, size: Si
                     algo: algo.clone(),
                     t,
                     backend: name.clone(),
+                    threads: None,
+                    torch_ms: None,
                     seeds: n,
                     ms,
                     single_ms: single,
@@ -198,52 +247,89 @@ pub fn run(samples: usize, algos: &[String], software: bool, cpu: bool, size: Si
             }
         }
     }
-    Ok(rows)
+    Ok(Report {
+        rows,
+        torch: torch.as_ref().map(|t| t.describe()),
+        machine: super::torch::machine(),
+        load: (load0, super::load_average()),
+    })
 }
 
-pub fn table(rows: &[Row], size: Size) -> String {
+pub fn table(rep: &Report, size: Size) -> String {
+    let rows = &rep.rows;
     let nets = match size {
         Size::Paper => "LSTM 2x256, MLP 256x256",
         Size::Small => "LSTM 1x32, MLP 64x64",
     };
-    let mut s = format!("B=10 episodes x T steps (MLP agents: 100 transitions), {nets}; medians\n");
+    let mut s = format!(
+        "B=10 episodes x T steps (MLP agents: 100 transitions), {nets}; medians. Machine: {}; load average {:.1} before, {:.1} after\n",
+        rep.machine, rep.load.0, rep.load.1
+    );
+    let measured = rep.torch.is_some();
+    let tcol = if measured { "PyTorch ms" } else { "PyTorch ms, recorded elsewhere" };
     s += &format!(
-        "| {:<10} | {:>4} | {:<44} | {:>5} | {:>10} | {:>8} | {:>18} | {:>10} | {:>7} | {:>10} |\n",
-        "algo", "T", "backend", "seeds", "ms/update", "ms/seed", "vs seeds one by one", "dispatches", "submits", "PyTorch ms"
+        "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10} | {:>8} | {:>18} | {:>10} | {:>7} | {:>w$} | {:>12} |\n",
+        "algo",
+        "T",
+        "backend",
+        "threads",
+        "seeds",
+        "ms/update",
+        "ms/seed",
+        "vs seeds one by one",
+        "dispatches",
+        "submits",
+        tcol,
+        "rocp / torch",
+        w = tcol.len()
     );
     s += &format!(
-        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
+        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
         "-".repeat(12),
         "-".repeat(6),
-        "-".repeat(46),
+        "-".repeat(28),
+        "-".repeat(9),
         "-".repeat(7),
         "-".repeat(12),
         "-".repeat(10),
         "-".repeat(20),
         "-".repeat(12),
         "-".repeat(9),
-        "-".repeat(12)
+        "-".repeat(tcol.len() + 2),
+        "-".repeat(14)
     );
     for r in rows {
         let t = if r.algo.starts_with('r') { r.t.to_string() } else { "1".into() };
-        // figures recorded on another machine (issue 5's 2-core Xeon): shown, never divided
-        let pt = if size == Size::Paper && r.seeds == 1 { pytorch_ms(&r.algo, r.t) } else { None };
         let opt = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$}")).unwrap_or("-".into());
+        let (pt, ratio) = match r.torch_ms {
+            Some(p) => (format!("{p:.1}"), format!("{:.2}", r.ms / p)),
+            None if !measured && size == Size::Paper && r.seeds == 1 && r.threads == Some(2) => (
+                pytorch_ms(&r.algo, r.t).map(|p| format!("{p:.0} (rec.)")).unwrap_or("-".into()),
+                "-".into(),
+            ),
+            None => ("-".into(), "-".into()),
+        };
         s += &format!(
-            "| {:<10} | {:>4} | {:<44} | {:>5} | {:>10.1} | {:>8.1} | {:>18} | {:>10} | {:>7} | {:>10} |\n",
+            "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10.1} | {:>8.1} | {:>18} | {:>10} | {:>7} | {:>w$} | {:>12} |\n",
             r.algo,
             t,
             r.backend,
+            r.threads.map(|t| t.to_string()).unwrap_or("-".into()),
             r.seeds,
             r.ms,
             r.ms / r.seeds as f64,
             r.single_ms.map(|one| format!("{:.2}x", r.ms / (one * r.seeds as f64))).unwrap_or("-".into()),
             opt(r.dispatches, 0),
             opt(r.submits, 1),
-            pt.map(|p| format!("{p:.0} (rec.)")).unwrap_or("-".into()),
+            pt,
+            ratio,
+            w = tcol.len()
         );
     }
-    s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here. PyTorch figures are\n";
-    s += "recorded ones from another machine (2-core Xeon, issue 5), not measured here: no ratio is computed from them.\n";
+    s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here.\n";
+    match &rep.torch {
+        Some(d) => s += &format!("{d}, alternating with rocp-gpu row by row; rocp / torch below 1: rocp-gpu is faster.\n"),
+        None => s += "PyTorch not available here (--torch PYTHON): its figures (2 threads) were recorded on another machine\n(2-core Xeon 2.6 GHz, 2 MB L2 per core, issue 5), not measured here, so no ratio is computed.\n",
+    }
     s
 }

@@ -541,3 +541,49 @@ pub fn gemm_threads() -> usize {
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }
+
+/// L2 cache bytes per core, read once: `ROCP_L2_BYTES` if set (e.g. `1048576`, `1M`, `2048K`),
+/// else Linux's `/sys/devices/system/cpu/cpu0/cache/index*/size` of the level-2 data or unified
+/// cache, else 1 MiB (the smaller of the machines this was tuned on). The recurrent steps are
+/// cut for it (`rnn.rs`).
+pub fn l2_bytes() -> usize {
+    static L2: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let forced = L2_FORCED.load(Ordering::Relaxed) as usize;
+    if forced > 0 {
+        return forced;
+    }
+    *L2.get_or_init(|| {
+        let parse = |s: &str| {
+            let s = s.trim();
+            let (num, mult) = match s.chars().last() {
+                Some('K' | 'k') => (&s[..s.len() - 1], 1usize << 10),
+                Some('M' | 'm') => (&s[..s.len() - 1], 1 << 20),
+                _ => (s, 1),
+            };
+            num.trim().parse::<usize>().ok().map(|n| n * mult).filter(|&n| n > 0)
+        };
+        if let Some(n) = std::env::var("ROCP_L2_BYTES").ok().as_deref().and_then(parse) {
+            return n;
+        }
+        for i in 0..8 {
+            let dir = format!("/sys/devices/system/cpu/cpu0/cache/index{i}");
+            let read = |f: &str| std::fs::read_to_string(format!("{dir}/{f}")).ok();
+            let (Some(level), Some(kind), Some(size)) = (read("level"), read("type"), read("size")) else { continue };
+            if level.trim() == "2" && kind.trim() != "Instruction" {
+                if let Some(n) = parse(&size) {
+                    return n;
+                }
+            }
+        }
+        1 << 20
+    })
+}
+
+static L2_FORCED: AtomicU64 = AtomicU64::new(0);
+
+/// Makes `l2_bytes` answer `bytes` from now on (None: back to what it read), for tests that check
+/// that results do not depend on how steps are cut.
+#[doc(hidden)]
+pub fn force_l2_bytes(bytes: Option<usize>) {
+    L2_FORCED.store(bytes.unwrap_or(0) as u64, Ordering::Relaxed);
+}
