@@ -85,3 +85,97 @@ fn cached_transposed_weights_follow_writes() {
     values[w_hh.offset()..][..new_w.len()].copy_from_slice(&new_w);
     assert_close("after writing one weight", &third, &fresh(&values), 1e-15);
 }
+
+/// f32, the paper's layer size: every module of an M-module unroll (outputs, parameter and
+/// input gradients) equals the same weights unrolled alone, bit for bit, whatever the pool's
+/// threads and the L2 size the steps are cut for (1 MiB, 2 MiB, 256 KiB: other blocks, other
+/// task orders).
+#[test]
+fn unrolls_are_bit_identical_whatever_the_plan() {
+    let mut rng = Rng::fresh("cpu rnn plans");
+    let (t, b, inp, h, m) = (12, 10, 3, 256, 3);
+    for cell in [Cell::Lstm, Cell::Gru] {
+        let seed = rng.next_u64();
+        let xs = rng.vec(t * b * inp);
+        let g_all = rng.vec(m * t * b * h);
+        // module md alone (M = 1) or all of them
+        let run = |modules: usize, md: usize| {
+            let be = CpuBackend::<f32>::new();
+            let mut pb = ParamsBuilder::new();
+            let full = Rnn::declare(&mut pb, "", cell, 2, inp, h, m, &mut HostRng::new(seed));
+            let ps_full = pb.build(&be);
+            let (rnn, ps) = if modules == m {
+                (full, ps_full)
+            } else {
+                let mut pb = ParamsBuilder::new();
+                let one = Rnn::declare(&mut pb, "", cell, 2, inp, h, 1, &mut HostRng::new(0));
+                let ps = pb.build(&be);
+                ps_full.copy_group_into(&be, md, &ps);
+                (one, ps)
+            };
+            let x = up(&be, &xs, &[1, t, b, inp]);
+            let w = rnn.work(&be, t, b);
+            let out = down(&be, &rnn.forward(&be, &ps, &x, t, b, &w, true, None));
+            let g = if modules == m { g_all.clone() } else { g_all[md * t * b * h..][..t * b * h].to_vec() };
+            let g = up(&be, &g, &[modules, t, b, h]);
+            let dx = poisoned(&be, &[modules, t, b, inp]);
+            ps.zero_grads(&be);
+            rnn.backward(&be, &ps, &x, t, b, &w, None, &g, Some(&dx));
+            let grads = down(&be, &ps.grads);
+            (out, grads, down(&be, &dx), ps)
+        };
+        let reference: Vec<_> = (0..m).map(|md| pool(1).install(|| run(1, md))).collect();
+        for l2 in [None, Some(1 << 20), Some(2 << 20), Some(256 << 10)] {
+            rocp_gpu::backend::cpu::force_l2_bytes(l2);
+            for threads in [1, 2, 3] {
+                let (out, grads, dx, ps) = pool(threads).install(|| run(m, 0));
+                for (md, (o1, g1, dx1, _)) in reference.iter().enumerate() {
+                    let what = format!("{cell:?} module {md} of {m}, {threads} threads, L2 {l2:?}");
+                    let n = t * b * h;
+                    assert!(out[md * n..][..n].iter().zip(o1).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: output");
+                    let gm = ps.group_slice(&grads, md, m);
+                    assert!(gm.iter().zip(g1).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: parameter gradients");
+                    let n = t * b * inp;
+                    assert!(dx[md * n..][..n].iter().zip(dx1).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: input gradient");
+                }
+            }
+        }
+        rocp_gpu::backend::cpu::force_l2_bytes(None);
+    }
+}
+
+/// f32 products batched in the module dimension: module md of M equals the same product alone
+/// on one thread, bit for bit, for products run as whole modules on the threads (small) and
+/// products cut across the threads (large), with 1 to 3 threads.
+#[test]
+fn batched_products_are_bit_identical_to_one_module() {
+    use rocp_gpu::backend::{Act, Gemm};
+    let mut rng = Rng::fresh("cpu gemm modules");
+    let m_mod = 3;
+    for (rows, k, n) in [(100, 33, 64), (2010, 64, 64), (300, 256, 256)] {
+        let av = rng.vec(m_mod * rows * k);
+        let bv = rng.vec(m_mod * k * n);
+        let biasv = rng.vec(m_mod * n);
+        let run = |modules: usize, md: usize| {
+            let be = CpuBackend::<f32>::new();
+            let sl = |v: &Vec<f64>, per: usize| if modules == m_mod { v.clone() } else { v[md * per..][..per].to_vec() };
+            let a = up(&be, &sl(&av, rows * k), &[modules, rows, k]);
+            let b = up(&be, &sl(&bv, k * n), &[modules, k, n]);
+            let bias = up(&be, &sl(&biasv, n), &[modules, n]);
+            let out = poisoned(&be, &[modules, rows, n]);
+            be.gemm(&a, &b, Some(&bias), &out, Gemm::nn().act(Act::Relu));
+            be.read(&out)
+        };
+        let reference: Vec<Vec<f32>> = (0..m_mod).map(|md| pool(1).install(|| run(1, md))).collect();
+        for threads in [1, 2, 3] {
+            let got = pool(threads).install(|| run(m_mod, 0));
+            for (md, want) in reference.iter().enumerate() {
+                let g = &got[md * rows * n..][..rows * n];
+                assert!(
+                    g.iter().zip(want).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{rows}x{k}x{n}, module {md} of {m_mod}, {threads} threads"
+                );
+            }
+        }
+    }
+}

@@ -127,7 +127,7 @@ macro_rules! impl_scalar {
                 csc: isize,
             ) {
                 // gemm computes dst = alpha·dst + beta·lhs·rhs (column stride first).
-                let par = if m >= 64 && m * n * k >= (1 << 21) {
+                let par = if gemm_threaded(m, n, k) {
                     gemm::Parallelism::Rayon(0)
                 } else {
                     gemm::Parallelism::None
@@ -139,6 +139,15 @@ macro_rules! impl_scalar {
             }
         }
     };
+}
+
+/// Whether one product runs on the pool's threads: from 64 rows and 16M multiply-adds (about
+/// 0.1 ms on one core). Smaller ones lose to the threads' wake-up and synchronisation, on a busy
+/// machine by far (the CI learning test's RSAC update, MLPs 64x64: 48 ms on one thread, 59 ms
+/// on two with the threshold at 2M). The threads split the output, never the sums, so results
+/// do not depend on this.
+pub fn gemm_threaded(m: usize, n: usize, k: usize) -> bool {
+    m >= 64 && m * n * k >= 1 << 24
 }
 
 impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32);

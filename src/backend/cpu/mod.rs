@@ -79,20 +79,31 @@ fn no_alias<T: Scalar>(op: &str, out: &CpuTensor<T>, inputs: &[&CpuTensor<T>]) {
 }
 
 pub struct CpuBackend<T: Scalar = f32> {
-    /// Transposed recurrent weights, most recently used first (see `rnn.rs`).
-    transposed: Mutex<Vec<Transposed<T>>>,
+    /// Packed recurrent weights, most recently used first (see `rnn.rs`).
+    packed: Mutex<Vec<Packed<T>>>,
 }
 
-/// `W_hhᵀ` of every module (`[M, H, G·H]`) of the weights at `key` (storage, offset, length)
-/// as they were at `stamp`.
-struct Transposed<T> {
-    key: (usize, usize, usize),
+/// How `CpuBackend::packed` lays out recurrent weights `W` (`[M, G·H, H]`) per module, in
+/// blocks of `block` hidden units (the last may be narrower), block `j0..j0 + n` at `G·H·j0`:
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Pack {
+    /// `Wᵀ` of the block's units of every gate, `[H][G][n]`: `p[(k·G + g)·n + j] = W[g·H + j0 + j][k]`
+    /// (the forward product `h·W_hhᵀ`); the field is G.
+    Forward(usize),
+    /// The block's columns of `W`, `[G·H][n]`: `p[r·n + j] = W[r][j0 + j]` (the backward `da·W_hh`).
+    Backward,
+}
+
+/// The packed copy of the weights at `key` (storage, offset, length, layout, block) as they were
+/// at `stamp`.
+struct Packed<T> {
+    key: (usize, usize, usize, Pack, usize),
     stamp: u64,
     data: Arc<Vec<T>>,
 }
 
-/// Transposed weights kept: a few networks' layers; older entries are dropped.
-const TRANSPOSED_KEPT: usize = 16;
+/// Packed weights kept: a few networks' layers, in both layouts; older entries are dropped.
+const PACKED_KEPT: usize = 32;
 
 impl<T: Scalar> Default for CpuBackend<T> {
     fn default() -> Self {
@@ -102,19 +113,19 @@ impl<T: Scalar> Default for CpuBackend<T> {
 
 impl<T: Scalar> CpuBackend<T> {
     pub fn new() -> Self {
-        CpuBackend { transposed: Mutex::new(Vec::new()) }
+        CpuBackend { packed: Mutex::new(Vec::new()) }
     }
     pub fn describe_static(&self) -> String {
         format!("cpu ({}, {} threads for large matrix products)", T::NAME, gemm_threads())
     }
 
-    /// `w` (`[M, rows, cols]`) transposed per module to `[M, cols, rows]`, from the cache while
-    /// `w`'s storage has not been written since.
-    fn transposed(&self, w: &CpuTensor<T>, modules: usize, rows: usize, cols: usize) -> Arc<Vec<T>> {
+    /// `w` (`[M, rows = G·H, cols = H]`) packed per module in blocks of `block` units (`Pack`),
+    /// from the cache while `w`'s storage has not been written since.
+    fn packed(&self, w: &CpuTensor<T>, modules: usize, rows: usize, cols: usize, pack: Pack, block: usize) -> Arc<Vec<T>> {
         let wd = w.r();
-        let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len());
+        let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len(), pack, block);
         let stamp = w.stamp();
-        let mut cache = self.transposed.lock().unwrap();
+        let mut cache = self.packed.lock().unwrap();
         let mut old = None;
         if let Some(i) = cache.iter().position(|e| e.key == key) {
             let e = cache.remove(i);
@@ -128,26 +139,39 @@ impl<T: Scalar> CpuBackend<T> {
         }
         let src = &wd[w.range()];
         let mut data = old.unwrap_or_else(|| vec![T::ZERO; src.len()]);
-        // blocks of 8 output rows, in tiles of 32 input rows: 8 output lines written whole, which
-        // stays in L1 even with the power-of-two stride between them
-        const ROWS: usize = 8;
-        assert_eq!(data.len(), modules * rows * cols, "transposed: weights of {modules} modules of {rows}x{cols}");
+        assert_eq!(data.len(), modules * rows * cols, "packed: weights of {modules} modules of {rows}x{cols}");
+        let h = cols;
         data.par_chunks_mut(rows * cols).enumerate().for_each(|(md, dm)| {
             let s = &src[md * rows * cols..][..rows * cols];
-            dm.par_chunks_mut(ROWS * rows).enumerate().for_each(|(blk, d)| {
-                for r0 in (0..rows).step_by(32) {
-                    for (dc, d) in d.chunks_exact_mut(rows).enumerate() {
-                        let c = blk * ROWS + dc;
-                        for r in r0..(r0 + 32).min(rows) {
-                            d[r] = s[r * cols + c];
+            // block j0.. is rows·n long (n = its width)
+            dm.par_chunks_mut(rows * block).enumerate().for_each(|(blk, d)| {
+                let (j0, n) = (blk * block, d.len() / rows);
+                match pack {
+                    Pack::Backward => {
+                        for (r, d) in d.chunks_exact_mut(n).enumerate() {
+                            d.copy_from_slice(&s[r * h + j0..][..n]);
+                        }
+                    }
+                    Pack::Forward(g) => {
+                        // 16 source rows (units) at a time, read along k while they stay in L1
+                        for gi in 0..g {
+                            for u0 in (0..n).step_by(16) {
+                                let u1 = (u0 + 16).min(n);
+                                for k in 0..h {
+                                    let o = (k * g + gi) * n;
+                                    for u in u0..u1 {
+                                        d[o + u] = s[(gi * h + j0 + u) * h + k];
+                                    }
+                                }
+                            }
                         }
                     }
                 }
             })
         });
         let data = Arc::new(data);
-        cache.insert(0, Transposed { key, stamp, data: data.clone() });
-        cache.truncate(TRANSPOSED_KEPT);
+        cache.insert(0, Packed { key, stamp, data: data.clone() });
+        cache.truncate(PACKED_KEPT);
         data
     }
 }
@@ -238,14 +262,15 @@ impl<T: Scalar> Backend for CpuBackend<T> {
             no_alias("gemm", out, &[bias]);
         }
         let (ad, bd) = (a.r(), b.r());
+        let bb = bias.map(|b| b.r());
         let mut od = out.w();
         let beta = if g.accumulate { T::ONE } else { T::ZERO };
         let (m, n, k) = (geo.m, geo.n, geo.k);
-        for md in 0..geo.modules {
+        let (ad, bd) = (&ad[..], &bd[..]);
+        // module md's product into its output block `c`
+        let one = |md: usize, c: &mut [T]| {
             let ao = a.offset + md * geo.a_strides[2];
             let bo = b.offset + md * geo.b_strides[2];
-            let oo = out.offset + md * m * n;
-            let c = &mut od[oo..oo + m * n];
             if k == 0 {
                 if !g.accumulate {
                     c.fill(T::ZERO);
@@ -272,9 +297,17 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                     );
                 }
             }
-            let bb = bias.map(|b| b.r());
             let brow = bias.zip(bb.as_ref()).map(|(b, bb)| &bb[b.offset + md * geo.bias_module_stride..][..n]);
             epilogue(c, n, brow, g.act);
+        };
+        let outs = &mut od[out.offset..out.offset + geo.modules * m * n];
+        // Several modules (seeds, twin critics) too small to be threaded one by one: whole
+        // modules on the pool's threads, each computed exactly as alone.
+        let work = geo.modules * m * n * k.max(1);
+        if geo.modules > 1 && m * n > 0 && !super::scalar::gemm_threaded(m, n, k) && work >= 1 << 20 {
+            outs.par_chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
+        } else if m * n > 0 {
+            outs.chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
         }
     }
 
@@ -515,7 +548,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
-        rnn::backward(shape, t..t + 1, g, None);
+        rnn::backward(self, shape, t..t + 1, g, None);
     }
 
     fn rnn_forward(&self, shape: &RnnShape, f: &RnnForward<CpuTensor<T>>) {
@@ -528,7 +561,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         g: &RnnBackward<CpuTensor<T>>,
         bias_grads: Option<(&CpuTensor<T>, &CpuTensor<T>)>,
     ) {
-        rnn::backward(shape, 0..shape.steps, g, bias_grads);
+        rnn::backward(self, shape, 0..shape.steps, g, bias_grads);
     }
 }
 

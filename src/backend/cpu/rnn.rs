@@ -9,14 +9,15 @@
 //! task writes is read by another task of the same step: that is what makes the shared buffers
 //! below sound.
 //!
-//! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh (`[H, G·H]`, cached by the
-//! backend until the weights are written): at B = 10 rows the GEMM is 3-4x faster with its
-//! right operand `[K, N]` than with it as Bᵀ. The backward product `da·W_hh` already is `[K, N]`.
+//! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh, the backward product `da·W_hh`
+//! a copy of W_hh, both packed per task (`CpuBackend::packed`, cached by the backend until the
+//! weights are written): at B = 10 rows the GEMM is 3-4x faster with its right operand `[K, N]`
+//! than with it as Bᵀ, and each task's weights are contiguous (see `Plan`).
 
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
-use super::{CpuBackend, CpuTensor, Scalar};
+use super::{CpuBackend, CpuTensor, Pack, Scalar};
 use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape, TensorView};
 
 /// A buffer the step threads share (see the module note for why this is sound).
@@ -46,25 +47,46 @@ impl<T> Shared<T> {
 
 /// How each step is cut: every module's units in `blocks` blocks of at most `block` units,
 /// task `i` being block `i % blocks` of module `i / blocks`; run on up to `threads` threads.
-struct Plan {
+///
+/// The recurrent weights are read in packed copies with each task's weights contiguous
+/// (`CpuBackend::packed`): a thread's share then spreads over all of its L2's sets (the
+/// `[H, G·H]` layout put every task's rows 4 KiB apart, half the sets of a 1 MiB L2 for
+/// half a row). When a thread's share of a step's weights is more than half its L2 (one
+/// thread on one 2x256 LSTM with 1 MiB of L2, or several modules), its tasks are made small
+/// (about L2/8 each): run in reverse every other step, the ones last run are still in cache.
+/// Every product is made of the same `GEMM_COLS`-column calls whatever the blocks, so the
+/// results do not depend on the plan (threads, modules, cache size).
+pub(super) struct Plan {
     threads: usize,
     modules: usize,
     blocks: usize,
-    block: usize,
+    pub(super) block: usize,
     hidden: usize,
 }
 
+/// Columns of one GEMM call in the step products. Fixed, so that every plan runs the same calls
+/// per output element (the `gemm` crate's k-blocking depends on the call's shape).
+const GEMM_COLS: usize = 64;
+
 impl Plan {
-    fn new(s: &RnnShape, steps: usize) -> Plan {
-        let threads = rayon::current_num_threads();
+    fn new<T>(s: &RnnShape, steps: usize) -> Plan {
+        let pool = rayon::current_num_threads();
+        let l2 = super::l2_bytes();
+        let module_bytes = s.gh() * s.hidden * std::mem::size_of::<T>();
+        let work = s.modules * s.batch * s.gh() * s.hidden;
         // Threads only pay on long unrolls of big steps: a step of B·G·H·H = 2.6M multiply-adds
-        // takes ~50 µs, starting the threads about as long, once per unroll.
-        let big = s.modules * s.batch * s.gh() * s.hidden >= 1 << 20 && steps >= 8;
-        let threads = if big { threads } else { 1 };
+        // takes ~50 µs, starting the threads about as long, once per unroll. Several small
+        // modules (seeds) go to the threads whole, from a quarter of that.
+        let big = work >= 1 << 20 && steps >= 8;
+        let many = s.modules >= 2 && work >= 1 << 18 && steps >= 8;
+        let threads = if big || many { pool } else { 1 };
         // about 4 tasks per thread so that shares even out, but no block under 64 units, where
         // the GEMM gets slower
-        let blocks = (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1);
-        let blocks = if threads == 1 { 1 } else { blocks };
+        let mut blocks = if threads == 1 { 1 } else { (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1) };
+        // a thread's weights past half its L2: tasks of about L2/8 (but not under 32 units)
+        if s.modules * module_bytes / threads > l2 / 2 {
+            blocks = blocks.max(module_bytes.div_ceil(l2 / 8).min(s.hidden / 32).max(1));
+        }
         let threads = threads.min(s.modules * blocks);
         Plan { threads, modules: s.modules, blocks, block: s.hidden.div_ceil(blocks), hidden: s.hidden }
     }
@@ -228,7 +250,7 @@ struct Fwd<'a, T> {
     s: &'a RnnShape,
     xp: &'a [T],
     bias: &'a [T],
-    /// `[M, H, G·H]`
+    /// packed `W_hhᵀ` (`Pack::Forward`)
     wt: &'a [T],
     hs: Shared<T>,
     cs: Option<Shared<T>>,
@@ -243,7 +265,8 @@ pub(super) fn forward<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, steps: Range<
     }
     s.check_forward(steps.end - 1, f);
     let (m, h, gh) = (s.modules, s.hidden, s.gh());
-    let wt = be.transposed(f.w_hh, m, gh, h);
+    let plan = Plan::new::<T>(s, steps.len());
+    let wt = be.packed(f.w_hh, m, gh, h, Pack::Forward(s.cell.gates()), plan.block);
     let (xp, bias) = (f.xp.r(), f.b_hh.r());
     let mut hs = f.hs.w();
     let mut cs = f.cs.map(|c| c.w());
@@ -257,7 +280,6 @@ pub(super) fn forward<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, steps: Range<
         cs: cs.as_mut().map(|c| Shared::new(&mut c[f.cs.unwrap().range()])),
         cache: cache.as_mut().map(|c| Shared::new(&mut c[f.cache.unwrap().range()])),
     };
-    let plan = Plan::new(s, steps.len());
     // per row the G products, then the cache's extra block (GRU)
     let width = s.batch * s.cell.gates().max(s.cell.cache_width()) * plan.block;
     run_steps(
@@ -286,25 +308,30 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
     // SAFETY (every `get`, `get_mut` below): this task alone writes `units` of module md at
     // step t+1; step t is only read.
     let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
+    // this task's panel: [H][G][n] (see `CpuBackend::packed`)
+    let panel = &ctx.wt[md * h * gh + j0 * gh..][..h * g * n];
     for k in 0..g {
-        // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
-        unsafe {
-            T::gemm_raw(
-                b,
-                h,
-                n,
-                T::ONE,
-                h_prev.as_ptr(),
-                h as isize,
-                1,
-                ctx.wt[md * h * gh + k * h + j0..].as_ptr(),
-                gh as isize,
-                1,
-                T::ZERO,
-                a[k * n..].as_mut_ptr(),
-                (wd * n) as isize,
-                1,
-            );
+        for c0 in (0..n).step_by(GEMM_COLS) {
+            let nc = GEMM_COLS.min(n - c0);
+            // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
+            unsafe {
+                T::gemm_raw(
+                    b,
+                    h,
+                    nc,
+                    T::ONE,
+                    h_prev.as_ptr(),
+                    h as isize,
+                    1,
+                    panel[k * n + c0..].as_ptr(),
+                    (g * n) as isize,
+                    1,
+                    T::ZERO,
+                    a[k * n + c0..].as_mut_ptr(),
+                    (wd * n) as isize,
+                    1,
+                );
+            }
         }
     }
     let bias = |k: usize| &ctx.bias[md * gh + k * h + j0..][..n];
@@ -421,6 +448,7 @@ struct Bwd<'a, T> {
     s: &'a RnnShape,
     dh_out: &'a [T],
     mask: Option<&'a [T]>,
+    /// packed `W_hh` (`Pack::Backward`)
     w: &'a [T],
     hs: &'a [T],
     cs: Option<&'a [T]>,
@@ -437,6 +465,7 @@ struct Bwd<'a, T> {
 /// gradients into `dxp[t]` (GRU also `da[t]`) and the new `carry`; the bias gradients into
 /// `bias_grads` (see `Backend::rnn_backward`).
 pub(super) fn backward<T: Scalar>(
+    be: &CpuBackend<T>,
     s: &RnnShape,
     steps: Range<usize>,
     g: &RnnBackward<CpuTensor<T>>,
@@ -446,7 +475,9 @@ pub(super) fn backward<T: Scalar>(
         return;
     }
     s.check_backward(steps.end - 1, g);
-    let (dh_out, w, hs, cache) = (g.dh_out.r(), g.w_hh.r(), g.hs.r(), g.cache.r());
+    let plan = Plan::new::<T>(s, steps.len());
+    let w = be.packed(g.w_hh, s.modules, s.gh(), s.hidden, Pack::Backward, plan.block);
+    let (dh_out, hs, cache) = (g.dh_out.r(), g.hs.r(), g.cache.r());
     let mask = g.mask.map(|m| m.r());
     let cs = g.cs.map(|c| c.r());
     let mut dxp = g.dxp.w();
@@ -460,7 +491,7 @@ pub(super) fn backward<T: Scalar>(
         s,
         dh_out: &dh_out[g.dh_out.range()],
         mask: mask.as_ref().map(|v| &v[g.mask.unwrap().range()]),
-        w: &w[g.w_hh.range()],
+        w: &w,
         hs: &hs[g.hs.range()],
         cs: cs.as_ref().map(|v| &v[g.cs.unwrap().range()]),
         cache: &cache[g.cache.range()],
@@ -469,7 +500,6 @@ pub(super) fn backward<T: Scalar>(
         carry: Shared::new(&mut carry[g.carry.range()]),
         sums: bias_grads.map(|_| (Shared::new(&mut sum_x), g.da.map(|_| Shared::new(&mut sum_a)))),
     };
-    let plan = Plan::new(s, steps.len());
     run_steps(
         &plan,
         steps.rev(),
@@ -479,7 +509,7 @@ pub(super) fn backward<T: Scalar>(
             backward_task(&ctx, t, md, units, scratch)
         },
     );
-    drop((dh_out, w, hs, cache, mask, cs, dxp, da, carry));
+    drop((dh_out, hs, cache, mask, cs, dxp, da, carry));
     if let Some((db_ih, db_hh)) = bias_grads {
         let add = |db: &CpuTensor<T>, sums: &[f64]| {
             assert_eq!(db.len(), m * gh, "rnn bias gradient: {:?} for {s:?}", db.shape);
@@ -507,24 +537,29 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: R
     if t + 1 < tt {
         let rec = ctx.da.unwrap_or(ctx.dxp);
         let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
-        // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
-        unsafe {
-            T::gemm_raw(
-                b,
-                gh,
-                n,
-                T::ONE,
-                src.as_ptr(),
-                gh as isize,
-                1,
-                ctx.w[md * gh * h + j0..].as_ptr(),
-                h as isize,
-                1,
-                T::ZERO,
-                dh.as_mut_ptr(),
-                n as isize,
-                1,
-            );
+        // this task's panel: [G·H][n] (see `CpuBackend::packed`)
+        let panel = &ctx.w[md * gh * h + j0 * gh..][..gh * n];
+        for c0 in (0..n).step_by(GEMM_COLS) {
+            let nc = GEMM_COLS.min(n - c0);
+            // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
+            unsafe {
+                T::gemm_raw(
+                    b,
+                    gh,
+                    nc,
+                    T::ONE,
+                    src.as_ptr(),
+                    gh as isize,
+                    1,
+                    panel[c0..].as_ptr(),
+                    n as isize,
+                    1,
+                    T::ZERO,
+                    dh[c0..].as_mut_ptr(),
+                    n as isize,
+                    1,
+                );
+            }
         }
     } else {
         dh.fill(T::ZERO);
