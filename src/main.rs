@@ -150,6 +150,9 @@ enum BenchWhat {
         /// Only the CPU backend.
         #[arg(long)]
         cpu_only: bool,
+        /// Module counts M to time.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,5")]
+        modules: Vec<usize>,
         /// CPU backend thread counts to time (default: 1 and every core).
         #[arg(long, value_delimiter = ',')]
         threads: Vec<usize>,
@@ -426,11 +429,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
         }
         Command::Bench { what } => match what {
-            BenchWhat::Rnn { samples, cells, cpu_only, threads, torch, no_torch } => {
+            BenchWhat::Rnn { samples, cells, cpu_only, modules, threads, torch, no_torch } => {
                 let cells = cells.iter().map(|c| parse_cell(c)).collect::<anyhow::Result<Vec<_>>>()?;
                 let torch = bench::torch::Torch::start(&bench::torch::Choice::new(torch, no_torch))?;
                 let threads = bench::torch::thread_counts(&threads);
-                print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only, &threads, torch)?));
+                print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only, &modules, &threads, torch)?));
             }
             BenchWhat::Update { samples, algos, software, no_cpu, seeds, size, threads, torch, no_torch } => {
                 let size: bench::update::Size = size.parse()?;

@@ -87,6 +87,7 @@ pub fn run(
     samples: usize,
     cells: &[Cell],
     cpu_only: bool,
+    modules_list: &[usize],
     threads: &[usize],
     mut torch: Option<super::torch::Torch>,
 ) -> Result<Report> {
@@ -101,7 +102,7 @@ pub fn run(
         .collect();
     let mut flip = false;
     for &cell in cells {
-        for modules in [1, 2, 5] {
+        for &modules in modules_list {
             for &th in threads {
                 let with_torch = cell == Cell::Lstm && modules == 1 && torch.is_some();
                 let mut torch_ms = None;

@@ -176,6 +176,11 @@ impl<T: Scalar> CpuBackend<T> {
     }
 }
 
+/// Elementwise ops from this many values run on the pool's threads, in chunks of
+/// `ELEMENTWISE_CHUNK` (several seeds' activations: 10 modules x 2000 rows x 64).
+const ELEMENTWISE_PAR: usize = 1 << 18;
+const ELEMENTWISE_CHUNK: usize = 1 << 15;
+
 /// `y = act(y + bias)` on every row (`n` values) of `c`; big outputs on rayon's threads.
 fn epilogue<T: Scalar>(c: &mut [T], n: usize, bias: Option<&[T]>, act: Act) {
     if bias.is_none() && act == Act::Identity {
@@ -317,7 +322,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let xd = x.r();
         let mut od = out.w();
         let (xs, os) = (&xd[x.range()], &mut od[out.range()]);
-        match op {
+        let run = |os: &mut [T], xs: &[T]| match op {
             Unary::Relu => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.relu()),
             Unary::Tanh => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.act_tanh()),
             Unary::Sigmoid => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.sigmoid()),
@@ -325,6 +330,11 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 let s = T::from_f64(s as f64);
                 os.iter_mut().zip(xs).for_each(|(o, &v)| *o = s * v)
             }
+        };
+        if os.len() >= ELEMENTWISE_PAR {
+            os.par_chunks_mut(ELEMENTWISE_CHUNK).zip(xs.par_chunks(ELEMENTWISE_CHUNK)).for_each(|(o, x)| run(o, x));
+        } else {
+            run(os, xs);
         }
     }
 
@@ -357,8 +367,18 @@ impl<T: Scalar> Backend for CpuBackend<T> {
             Binary::TanhGrad => |dy, y| dy * (T::ONE - y * y),
             Binary::SigmoidGrad => |dy, y| dy * y * (T::ONE - y),
         };
-        for ((o, &x), &y) in os.iter_mut().zip(xs).zip(ys) {
-            *o = f(x, y);
+        let run = |os: &mut [T], xs: &[T], ys: &[T]| {
+            for ((o, &x), &y) in os.iter_mut().zip(xs).zip(ys) {
+                *o = f(x, y);
+            }
+        };
+        if os.len() >= ELEMENTWISE_PAR {
+            os.par_chunks_mut(ELEMENTWISE_CHUNK)
+                .zip(xs.par_chunks(ELEMENTWISE_CHUNK))
+                .zip(ys.par_chunks(ELEMENTWISE_CHUNK))
+                .for_each(|((o, x), y)| run(o, x, y));
+        } else {
+            run(os, xs, ys);
         }
     }
 
