@@ -433,7 +433,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 let cells = cells.iter().map(|c| parse_cell(c)).collect::<anyhow::Result<Vec<_>>>()?;
                 let torch = bench::torch::Torch::start(&bench::torch::Choice::new(torch, no_torch))?;
                 let threads = bench::torch::thread_counts(&threads);
-                print!("{}", bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only, &modules, &threads, torch)?));
+                print!(
+                    "{}",
+                    bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only, &modules, &threads, torch)?)
+                );
             }
             BenchWhat::Update { samples, algos, software, no_cpu, seeds, size, threads, torch, no_torch } => {
                 let size: bench::update::Size = size.parse()?;

@@ -132,11 +132,17 @@ fn unrolls_are_bit_identical_whatever_the_plan() {
                 for (md, (o1, g1, dx1, _)) in reference.iter().enumerate() {
                     let what = format!("{cell:?} module {md} of {m}, {threads} threads, L2 {l2:?}");
                     let n = t * b * h;
-                    assert!(out[md * n..][..n].iter().zip(o1).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: output");
+                    assert!(
+                        out[md * n..][..n].iter().zip(o1).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{what}: output"
+                    );
                     let gm = ps.group_slice(&grads, md, m);
                     assert!(gm.iter().zip(g1).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: parameter gradients");
                     let n = t * b * inp;
-                    assert!(dx[md * n..][..n].iter().zip(dx1).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: input gradient");
+                    assert!(
+                        dx[md * n..][..n].iter().zip(dx1).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{what}: input gradient"
+                    );
                 }
             }
         }
@@ -158,7 +164,8 @@ fn batched_products_are_bit_identical_to_one_module() {
         let biasv = rng.vec(m_mod * n);
         let run = |modules: usize, md: usize| {
             let be = CpuBackend::<f32>::new();
-            let sl = |v: &Vec<f64>, per: usize| if modules == m_mod { v.clone() } else { v[md * per..][..per].to_vec() };
+            let sl =
+                |v: &Vec<f64>, per: usize| if modules == m_mod { v.clone() } else { v[md * per..][..per].to_vec() };
             let a = up(&be, &sl(&av, rows * k), &[modules, rows, k]);
             let b = up(&be, &sl(&bv, k * n), &[modules, k, n]);
             let bias = up(&be, &sl(&biasv, n), &[modules, n]);

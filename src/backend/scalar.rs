@@ -127,11 +127,7 @@ macro_rules! impl_scalar {
                 csc: isize,
             ) {
                 // gemm computes dst = alpha·dst + beta·lhs·rhs (column stride first).
-                let par = if gemm_threaded(m, n, k) {
-                    gemm::Parallelism::Rayon(0)
-                } else {
-                    gemm::Parallelism::None
-                };
+                let par = if gemm_threaded(m, n, k) { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
                 let read_dst = beta != 0.0;
                 gemm::gemm(
                     m, n, k, c, csc, rsc, read_dst, a, csa, rsa, b, csb, rsb, beta, alpha, false, false, false, par,

@@ -206,9 +206,7 @@ pub fn table(rep: &Report) -> String {
                 (format!("{f:.2} / {t:.2}"), format!("{:.2} / {:.2}", r.forward_ms / f, r.train_ms / t))
             }
             (None, true) if rep.torch.is_none() => (
-                pytorch_recorded_ms(r.threads.unwrap())
-                    .map(|(f, t)| format!("{f} / {t} (rec.)"))
-                    .unwrap_or("-".into()),
+                pytorch_recorded_ms(r.threads.unwrap()).map(|(f, t)| format!("{f} / {t} (rec.)")).unwrap_or("-".into()),
                 "-".into(),
             ),
             _ => ("-".into(), "-".into()),

@@ -110,7 +110,9 @@ impl Torch {
 
     /// ms per update of `algo` (`bench update`'s shapes).
     pub fn update(&mut self, algo: &str, t: usize, size: &str, threads: usize, samples: usize) -> Result<f64> {
-        let v = self.ask(json!({"bench": "update", "algo": algo, "t": t, "size": size, "threads": threads, "samples": samples}))?;
+        let v = self.ask(
+            json!({"bench": "update", "algo": algo, "t": t, "size": size, "threads": threads, "samples": samples}),
+        )?;
         Ok(v["ms"].as_f64().unwrap_or(f64::NAN))
     }
 
@@ -150,7 +152,11 @@ pub fn thread_counts(list: &[usize]) -> Vec<usize> {
 pub fn machine() -> String {
     let model = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     format!("{model}, {cores} cores, L2 {} KiB per core", crate::backend::cpu::l2_bytes() / 1024)

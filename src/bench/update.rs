@@ -188,7 +188,8 @@ pub fn run(
                         torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
                     }
                 }
-                let single = super::torch::with_threads(th, || time_update(&cpu_be, &|| {}, &algo, t, size, 1, samples))??;
+                let single =
+                    super::torch::with_threads(th, || time_update(&cpu_be, &|| {}, &algo, t, size, 1, samples))??;
                 if !flip {
                     if let Some(tc) = torch.as_mut() {
                         torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
@@ -208,8 +209,9 @@ pub fn run(
                     submits: None,
                 });
                 if seeds > 1 {
-                    let ms =
-                        super::torch::with_threads(th, || time_update(&cpu_be, &|| {}, &algo, t, size, seeds, samples))??;
+                    let ms = super::torch::with_threads(th, || {
+                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, samples)
+                    })??;
                     rows.push(Row {
                         algo: algo.clone(),
                         t,
@@ -303,10 +305,9 @@ pub fn table(rep: &Report, size: Size) -> String {
         let opt = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$}")).unwrap_or("-".into());
         let (pt, ratio) = match r.torch_ms {
             Some(p) => (format!("{p:.1}"), format!("{:.2}", r.ms / p)),
-            None if !measured && size == Size::Paper && r.seeds == 1 && r.threads == Some(2) => (
-                pytorch_ms(&r.algo, r.t).map(|p| format!("{p:.0} (rec.)")).unwrap_or("-".into()),
-                "-".into(),
-            ),
+            None if !measured && size == Size::Paper && r.seeds == 1 && r.threads == Some(2) => {
+                (pytorch_ms(&r.algo, r.t).map(|p| format!("{p:.0} (rec.)")).unwrap_or("-".into()), "-".into())
+            }
             None => ("-".into(), "-".into()),
         };
         s += &format!(

@@ -121,7 +121,15 @@ impl<T: Scalar> CpuBackend<T> {
 
     /// `w` (`[M, rows = G·H, cols = H]`) packed per module in blocks of `block` units (`Pack`),
     /// from the cache while `w`'s storage has not been written since.
-    fn packed(&self, w: &CpuTensor<T>, modules: usize, rows: usize, cols: usize, pack: Pack, block: usize) -> Arc<Vec<T>> {
+    fn packed(
+        &self,
+        w: &CpuTensor<T>,
+        modules: usize,
+        rows: usize,
+        cols: usize,
+        pack: Pack,
+        block: usize,
+    ) -> Arc<Vec<T>> {
         let wd = w.r();
         let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len(), pack, block);
         let stamp = w.stamp();
