@@ -80,20 +80,31 @@ fn no_alias<T: Scalar>(op: &str, out: &CpuTensor<T>, inputs: &[&CpuTensor<T>]) {
 }
 
 pub struct CpuBackend<T: Scalar = f32> {
-    /// Transposed recurrent weights, most recently used first (see `rnn.rs`).
-    transposed: Mutex<Vec<Transposed<T>>>,
+    /// Packed recurrent weights, most recently used first (see `rnn.rs`).
+    packed: Mutex<Vec<Packed<T>>>,
 }
 
-/// `W_hhᵀ` of every module (`[M, H, G·H]`) of the weights at `key` (storage, offset, length)
-/// as they were at `stamp`.
-struct Transposed<T> {
-    key: (usize, usize, usize),
+/// How `CpuBackend::packed` lays out recurrent weights `W` (`[M, G·H, H]`) per module, in
+/// blocks of `block` hidden units (the last may be narrower), block `j0..j0 + n` at `G·H·j0`:
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Pack {
+    /// `Wᵀ` of the block's units of every gate, `[H][G][n]`: `p[(k·G + g)·n + j] = W[g·H + j0 + j][k]`
+    /// (the forward product `h·W_hhᵀ`); the field is G.
+    Forward(usize),
+    /// The block's columns of `W`, `[G·H][n]`: `p[r·n + j] = W[r][j0 + j]` (the backward `da·W_hh`).
+    Backward,
+}
+
+/// The packed copy of the weights at `key` (storage, offset, length, layout, block) as they were
+/// at `stamp`.
+struct Packed<T> {
+    key: (usize, usize, usize, Pack, usize),
     stamp: u64,
     data: Arc<Vec<T>>,
 }
 
-/// Transposed weights kept: a few networks' layers; older entries are dropped.
-const TRANSPOSED_KEPT: usize = 16;
+/// Packed weights kept: a few networks' layers, in both layouts; older entries are dropped.
+const PACKED_KEPT: usize = 32;
 
 impl<T: Scalar> Default for CpuBackend<T> {
     fn default() -> Self {
@@ -103,19 +114,27 @@ impl<T: Scalar> Default for CpuBackend<T> {
 
 impl<T: Scalar> CpuBackend<T> {
     pub fn new() -> Self {
-        CpuBackend { transposed: Mutex::new(Vec::new()) }
+        CpuBackend { packed: Mutex::new(Vec::new()) }
     }
     pub fn describe_static(&self) -> String {
         format!("cpu ({}, {} threads for large matrix products)", T::NAME, gemm_threads())
     }
 
-    /// `w` (`[M, rows, cols]`) transposed per module to `[M, cols, rows]`, from the cache while
-    /// `w`'s storage has not been written since.
-    fn transposed(&self, w: &CpuTensor<T>, modules: usize, rows: usize, cols: usize) -> Arc<Vec<T>> {
+    /// `w` (`[M, rows = G·H, cols = H]`) packed per module in blocks of `block` units (`Pack`),
+    /// from the cache while `w`'s storage has not been written since.
+    fn packed(
+        &self,
+        w: &CpuTensor<T>,
+        modules: usize,
+        rows: usize,
+        cols: usize,
+        pack: Pack,
+        block: usize,
+    ) -> Arc<Vec<T>> {
         let wd = w.r();
-        let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len());
+        let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len(), pack, block);
         let stamp = w.stamp();
-        let mut cache = self.transposed.lock().unwrap();
+        let mut cache = self.packed.lock().unwrap();
         let mut old = None;
         if let Some(i) = cache.iter().position(|e| e.key == key) {
             let e = cache.remove(i);
@@ -129,29 +148,47 @@ impl<T: Scalar> CpuBackend<T> {
         }
         let src = &wd[w.range()];
         let mut data = old.unwrap_or_else(|| vec![T::ZERO; src.len()]);
-        // blocks of 8 output rows, in tiles of 32 input rows: 8 output lines written whole, which
-        // stays in L1 even with the power-of-two stride between them
-        const ROWS: usize = 8;
-        assert_eq!(data.len(), modules * rows * cols, "transposed: weights of {modules} modules of {rows}x{cols}");
+        assert_eq!(data.len(), modules * rows * cols, "packed: weights of {modules} modules of {rows}x{cols}");
+        let h = cols;
         data.par_chunks_mut(rows * cols).enumerate().for_each(|(md, dm)| {
             let s = &src[md * rows * cols..][..rows * cols];
-            dm.par_chunks_mut(ROWS * rows).enumerate().for_each(|(blk, d)| {
-                for r0 in (0..rows).step_by(32) {
-                    for (dc, d) in d.chunks_exact_mut(rows).enumerate() {
-                        let c = blk * ROWS + dc;
-                        for r in r0..(r0 + 32).min(rows) {
-                            d[r] = s[r * cols + c];
+            // block j0.. is rows·n long (n = its width)
+            dm.par_chunks_mut(rows * block).enumerate().for_each(|(blk, d)| {
+                let (j0, n) = (blk * block, d.len() / rows);
+                match pack {
+                    Pack::Backward => {
+                        for (r, d) in d.chunks_exact_mut(n).enumerate() {
+                            d.copy_from_slice(&s[r * h + j0..][..n]);
+                        }
+                    }
+                    Pack::Forward(g) => {
+                        // 16 source rows (units) at a time, read along k while they stay in L1
+                        for gi in 0..g {
+                            for u0 in (0..n).step_by(16) {
+                                let u1 = (u0 + 16).min(n);
+                                for k in 0..h {
+                                    let o = (k * g + gi) * n;
+                                    for u in u0..u1 {
+                                        d[o + u] = s[(gi * h + j0 + u) * h + k];
+                                    }
+                                }
+                            }
                         }
                     }
                 }
             })
         });
         let data = Arc::new(data);
-        cache.insert(0, Transposed { key, stamp, data: data.clone() });
-        cache.truncate(TRANSPOSED_KEPT);
+        cache.insert(0, Packed { key, stamp, data: data.clone() });
+        cache.truncate(PACKED_KEPT);
         data
     }
 }
+
+/// Elementwise ops from this many values run on the pool's threads, in chunks of
+/// `ELEMENTWISE_CHUNK` (several seeds' activations: 10 modules x 2000 rows x 64).
+const ELEMENTWISE_PAR: usize = 1 << 18;
+const ELEMENTWISE_CHUNK: usize = 1 << 15;
 
 /// `y = act(y + bias)` on every row (`n` values) of `c`; big outputs on rayon's threads.
 fn epilogue<T: Scalar>(c: &mut [T], n: usize, bias: Option<&[T]>, act: Act) {
@@ -239,14 +276,15 @@ impl<T: Scalar> Backend for CpuBackend<T> {
             no_alias("gemm", out, &[bias]);
         }
         let (ad, bd) = (a.r(), b.r());
+        let bb = bias.map(|b| b.r());
         let mut od = out.w();
         let beta = if g.accumulate { T::ONE } else { T::ZERO };
         let (m, n, k) = (geo.m, geo.n, geo.k);
-        for md in 0..geo.modules {
+        let (ad, bd) = (&ad[..], &bd[..]);
+        // module md's product into its output block `c`
+        let one = |md: usize, c: &mut [T]| {
             let ao = a.offset + md * geo.a_strides[2];
             let bo = b.offset + md * geo.b_strides[2];
-            let oo = out.offset + md * m * n;
-            let c = &mut od[oo..oo + m * n];
             if k == 0 {
                 if !g.accumulate {
                     c.fill(T::ZERO);
@@ -273,9 +311,17 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                     );
                 }
             }
-            let bb = bias.map(|b| b.r());
             let brow = bias.zip(bb.as_ref()).map(|(b, bb)| &bb[b.offset + md * geo.bias_module_stride..][..n]);
             epilogue(c, n, brow, g.act);
+        };
+        let outs = &mut od[out.offset..out.offset + geo.modules * m * n];
+        // Several modules (seeds, twin critics) too small to be threaded one by one: whole
+        // modules on the pool's threads, each computed exactly as alone.
+        let work = geo.modules * m * n * k.max(1);
+        if geo.modules > 1 && m * n > 0 && !super::scalar::gemm_threaded(m, n, k) && work >= 1 << 20 {
+            outs.par_chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
+        } else if m * n > 0 {
+            outs.chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
         }
     }
 
@@ -285,7 +331,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let xd = x.r();
         let mut od = out.w();
         let (xs, os) = (&xd[x.range()], &mut od[out.range()]);
-        match op {
+        let run = |os: &mut [T], xs: &[T]| match op {
             Unary::Relu => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.relu()),
             Unary::Tanh => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.act_tanh()),
             Unary::Sigmoid => os.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.sigmoid()),
@@ -293,6 +339,11 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 let s = T::from_f64(s as f64);
                 os.iter_mut().zip(xs).for_each(|(o, &v)| *o = s * v)
             }
+        };
+        if os.len() >= ELEMENTWISE_PAR {
+            os.par_chunks_mut(ELEMENTWISE_CHUNK).zip(xs.par_chunks(ELEMENTWISE_CHUNK)).for_each(|(o, x)| run(o, x));
+        } else {
+            run(os, xs);
         }
     }
 
@@ -325,8 +376,18 @@ impl<T: Scalar> Backend for CpuBackend<T> {
             Binary::TanhGrad => |dy, y| dy * (T::ONE - y * y),
             Binary::SigmoidGrad => |dy, y| dy * y * (T::ONE - y),
         };
-        for ((o, &x), &y) in os.iter_mut().zip(xs).zip(ys) {
-            *o = f(x, y);
+        let run = |os: &mut [T], xs: &[T], ys: &[T]| {
+            for ((o, &x), &y) in os.iter_mut().zip(xs).zip(ys) {
+                *o = f(x, y);
+            }
+        };
+        if os.len() >= ELEMENTWISE_PAR {
+            os.par_chunks_mut(ELEMENTWISE_CHUNK)
+                .zip(xs.par_chunks(ELEMENTWISE_CHUNK))
+                .zip(ys.par_chunks(ELEMENTWISE_CHUNK))
+                .for_each(|((o, x), y)| run(o, x, y));
+        } else {
+            run(os, xs, ys);
         }
     }
 
@@ -542,7 +603,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
-        rnn::backward(shape, t..t + 1, g, None);
+        rnn::backward(self, shape, t..t + 1, g, None);
     }
 
     fn rnn_forward(&self, shape: &RnnShape, f: &RnnForward<CpuTensor<T>>) {
@@ -555,7 +616,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         g: &RnnBackward<CpuTensor<T>>,
         bias_grads: Option<(&CpuTensor<T>, &CpuTensor<T>)>,
     ) {
-        rnn::backward(shape, 0..shape.steps, g, bias_grads);
+        rnn::backward(self, shape, 0..shape.steps, g, bias_grads);
     }
 }
 
@@ -567,4 +628,50 @@ pub fn gemm_threads() -> usize {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+}
+
+/// L2 cache bytes per core, read once: `ROCP_L2_BYTES` if set (e.g. `1048576`, `1M`, `2048K`),
+/// else Linux's `/sys/devices/system/cpu/cpu0/cache/index*/size` of the level-2 data or unified
+/// cache, else 1 MiB (the smaller of the machines this was tuned on). The recurrent steps are
+/// cut for it (`rnn.rs`).
+pub fn l2_bytes() -> usize {
+    static L2: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let forced = L2_FORCED.load(Ordering::Relaxed) as usize;
+    if forced > 0 {
+        return forced;
+    }
+    *L2.get_or_init(|| {
+        let parse = |s: &str| {
+            let s = s.trim();
+            let (num, mult) = match s.chars().last() {
+                Some('K' | 'k') => (&s[..s.len() - 1], 1usize << 10),
+                Some('M' | 'm') => (&s[..s.len() - 1], 1 << 20),
+                _ => (s, 1),
+            };
+            num.trim().parse::<usize>().ok().map(|n| n * mult).filter(|&n| n > 0)
+        };
+        if let Some(n) = std::env::var("ROCP_L2_BYTES").ok().as_deref().and_then(parse) {
+            return n;
+        }
+        for i in 0..8 {
+            let dir = format!("/sys/devices/system/cpu/cpu0/cache/index{i}");
+            let read = |f: &str| std::fs::read_to_string(format!("{dir}/{f}")).ok();
+            let (Some(level), Some(kind), Some(size)) = (read("level"), read("type"), read("size")) else { continue };
+            if level.trim() == "2" && kind.trim() != "Instruction" {
+                if let Some(n) = parse(&size) {
+                    return n;
+                }
+            }
+        }
+        1 << 20
+    })
+}
+
+static L2_FORCED: AtomicU64 = AtomicU64::new(0);
+
+/// Makes `l2_bytes` answer `bytes` from now on (None: back to what it read), for tests that check
+/// that results do not depend on how steps are cut.
+#[doc(hidden)]
+pub fn force_l2_bytes(bytes: Option<usize>) {
+    L2_FORCED.store(bytes.unwrap_or(0) as u64, Ordering::Relaxed);
 }
