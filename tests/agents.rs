@@ -395,7 +395,11 @@ fn acting_on_the_cpu_matches_acting_on_the_gpu() {
                 let obs = rng.vec(od);
                 let a = on_gpu.act(&gpu, &mut agent, &obs, true);
                 let b = on_cpu.act(&gpu, &mut agent, &obs, true);
-                assert_close(&format!("{id} round {round} step {step} action"), &b, &a, 1e-5);
+                // f32 products in another order: compare on the scale of the actions (|a| <= 1), not
+                // relative to an action that happens to be near 0 (a -0.0041 differed by 5e-8)
+                for (x, y) in b.iter().zip(&a) {
+                    assert!((x - y).abs() <= 1e-5, "{id} round {round} step {step} action: {x} vs {y}");
+                }
             }
             assert_close(&format!("{id} memory"), &flat(on_cpu.memory(&gpu)), &flat(on_gpu.memory(&gpu)), 1e-5);
             // new weights reach both copies at the refresh (an episode end)
