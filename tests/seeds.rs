@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use rocp_gpu::metrics::{self, Message};
+use rocp_gpu::metrics;
 
 const BIN: &str = env!("CARGO_BIN_EXE_rocp-gpu");
 
@@ -47,19 +47,11 @@ fn run(a: &[String], env: &[(&str, &str)]) -> Output {
     Command::new(BIN).args(a).envs(env.iter().copied()).output().unwrap()
 }
 
-/// The deterministic content of a run's metrics: every message but /perf, without wall time.
-fn content(dir: &Path) -> Vec<(String, Vec<(String, String)>)> {
-    let (msgs, complete) = metrics::read(&dir.join("metrics.mcap")).unwrap();
+/// The deterministic content of a finished run's metrics (every message but /perf, no wall time).
+fn content(dir: &Path) -> Vec<metrics::MessageContent> {
+    let (v, complete) = metrics::deterministic_content(&dir.join("metrics.mcap")).unwrap();
     assert!(complete, "{}: run did not finish its metrics", dir.display());
-    msgs.iter()
-        .filter(|m: &&Message| m.topic != "/perf")
-        .map(|m| {
-            (
-                m.topic.clone(),
-                m.fields.iter().filter(|(k, _)| *k != "wall_s").map(|(k, v)| (k.clone(), v.to_string())).collect(),
-            )
-        })
-        .collect()
+    v
 }
 
 fn assert_same_content(a: &Path, b: &Path, what: &str) {

@@ -63,16 +63,10 @@ fn state(dir: &Path, id: usize) -> TaskStatus {
 }
 
 /// Every message but /perf, without wall time.
-fn content(run: &Path) -> Vec<(String, Vec<(String, String)>)> {
-    let (msgs, complete) = metrics::read(&run.join("metrics.mcap")).unwrap();
+fn content(run: &Path) -> Vec<metrics::MessageContent> {
+    let (v, complete) = metrics::deterministic_content(&run.join("metrics.mcap")).unwrap();
     assert!(complete, "{}: metrics not finished", run.display());
-    msgs.iter()
-        .filter(|m| m.topic != "/perf")
-        .map(|m| {
-            let f = m.fields.iter().filter(|(k, _)| *k != "wall_s").map(|(k, v)| (k.clone(), v.to_string()));
-            (m.topic.clone(), f.collect())
-        })
-        .collect()
+    v
 }
 
 /// Set task `id`'s own overrides in DIR/sweep.toml (what a user may edit).

@@ -160,6 +160,24 @@ pub fn read(path: &Path) -> Result<(Vec<Message>, bool)> {
 }
 
 /// The run's metadata record (config, seed, device, version, git revision).
+/// A message's topic and its fields as text.
+pub type MessageContent = (String, Vec<(String, String)>);
+
+/// What an exact resume or a batched seed must reproduce of a run's metrics: every message but
+/// `/perf`, without `wall_s`, values as text; and whether the file was finished.
+pub fn deterministic_content(path: &Path) -> Result<(Vec<MessageContent>, bool)> {
+    let (msgs, complete) = read(path)?;
+    let v = msgs
+        .iter()
+        .filter(|m| m.topic != "/perf")
+        .map(|m| {
+            let fields = m.fields.iter().filter(|(k, _)| *k != "wall_s").map(|(k, v)| (k.clone(), v.to_string()));
+            (m.topic.clone(), fields.collect())
+        })
+        .collect();
+    Ok((v, complete))
+}
+
 pub fn metadata(path: &Path) -> Result<BTreeMap<String, String>> {
     metadata_named(path, "run")
 }
