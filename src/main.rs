@@ -313,7 +313,8 @@ fn resume(dir: &std::path::Path, device: Option<String>) -> anyhow::Result<ExitC
     let seed_folder = || {
         std::fs::read_dir(dir).ok()?.filter_map(|e| e.ok()).map(|e| e.path()).find(|p| p.join("config.toml").is_file())
     };
-    let run = if dir.join("config.toml").exists() { dir.to_path_buf() } else { seed_folder().unwrap_or(dir.to_path_buf()) };
+    let run =
+        if dir.join("config.toml").exists() { dir.to_path_buf() } else { seed_folder().unwrap_or(dir.to_path_buf()) };
     let cfg = rocp_gpu::train::Config::of_run(&run)?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dev = device.unwrap_or(cfg.device.clone());

@@ -437,7 +437,13 @@ fn batched_seeds_match_one_agent_per_seed() {
         let batches: Vec<Vec<Batch>> = (0..3)
             .map(|_| {
                 (0..3)
-                    .map(|s| if rec { episodes(&mut rng, t, 2 + s, od, ad, 0.0) } else { transitions(&mut rng, bm, od, ad) })
+                    .map(|s| {
+                        if rec {
+                            episodes(&mut rng, t, 2 + s, od, ad, 0.0)
+                        } else {
+                            transitions(&mut rng, bm, od, ad)
+                        }
+                    })
                     .collect()
             })
             .collect();
@@ -469,7 +475,11 @@ fn batched_seeds_match_one_agent_per_seed() {
                 (per_batched, per_single) = (d1 - d0, (d2 - d1) / seeds.len() as u64);
             }
             if counts.is_some() {
-                assert_eq!(per_batched, per_single, "{:?}/{:?}: dispatches per update, 3 seeds vs 1", cfg.rule, cfg.encoder);
+                assert_eq!(
+                    per_batched, per_single,
+                    "{:?}/{:?}: dispatches per update, 3 seeds vs 1",
+                    cfg.rule, cfg.encoder
+                );
             }
             for (s, one) in singles.iter().enumerate() {
                 for ((role, ps), (_, ps1)) in batched.params().into_iter().zip(one.params()) {

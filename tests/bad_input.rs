@@ -284,7 +284,9 @@ fn an_existing_run_is_never_changed_by_bad_input() {
     assert_eq!(before, hashes(run), "a file of the run changed");
     // repeated or malformed seed lists, and a batched run into the folder that holds this run
     let parent = run.parent().unwrap().display().to_string();
-    for (seeds, words) in [("0,0", &["seed 0 is given twice"][..]), ("4-2", &["range 4-2 is empty"]), ("x", &["'x' is not a seed"])] {
+    for (seeds, words) in
+        [("0,0", &["seed 0 is given twice"][..]), ("4-2", &["range 4-2 is empty"]), ("x", &["'x' is not a seed"])]
+    {
         fails_naming(&["train", "--algo", "sac", "--env", "pendulum", "--seeds", seeds, "--out", &parent], words);
     }
     // a batch whose seed 0 folder already holds a run: refused before any seed is written
@@ -292,7 +294,10 @@ fn an_existing_run_is_never_changed_by_bad_input() {
     std::fs::create_dir_all(batch.join("seed-0")).unwrap();
     std::fs::copy(run.join("config.toml"), batch.join("seed-0").join("config.toml")).unwrap();
     let b = batch.display().to_string();
-    fails_naming(&["train", "--algo", "sac", "--env", "pendulum", "--seeds", "99,0", "--out", &b], &["seed-0", "already holds a run"]);
+    fails_naming(
+        &["train", "--algo", "sac", "--env", "pendulum", "--seeds", "99,0", "--out", &b],
+        &["seed-0", "already holds a run"],
+    );
     assert!(!batch.join("seed-99").exists(), "nothing is written for the other seeds");
     let _ = std::fs::remove_dir_all(&d);
 }

@@ -82,7 +82,10 @@ fn assert_same_checkpoints(a: &Path, b: &Path, what: &str) {
         v
     };
     let (la, lb) = (list(a), list(b));
-    assert_eq!(la.iter().map(|p| p.file_name()).collect::<Vec<_>>(), lb.iter().map(|p| p.file_name()).collect::<Vec<_>>());
+    assert_eq!(
+        la.iter().map(|p| p.file_name()).collect::<Vec<_>>(),
+        lb.iter().map(|p| p.file_name()).collect::<Vec<_>>()
+    );
     for (ca, cb) in la.iter().zip(&lb) {
         let mut n = 0;
         for e in std::fs::read_dir(ca).unwrap() {
@@ -189,8 +192,12 @@ fn sigterm_checkpoints_and_resumes_exactly() {
         let a = tmp(&format!("term-{algo}-a"));
         assert!(run(&args(algo, env, steps, "2,3", &a), &[]).status.success());
         let b = tmp(&format!("term-{algo}-b"));
-        let mut child =
-            Command::new(BIN).args(args(algo, env, steps, "2,3", &b)).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+        let mut child = Command::new(BIN)
+            .args(args(algo, env, steps, "2,3", &b))
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
         let dirs: Vec<PathBuf> = [2, 3].iter().map(|s| b.join(format!("seed-{s}"))).collect();
         wait_for(&mut child, &dirs, 250, 3, algo);
         let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();

@@ -426,11 +426,16 @@ impl<B: Backend> Agent<B> {
         let (seed_stride, critic_stride) = if per_module { (nq * seq, seq) } else { (seq, 0) };
         let hs = h.sub(first * b * f, &[h.len() - first * b * f]);
         let out_strides = [nq * n * (f + ad), n * (f + ad), f + ad];
-        let blocks =
-            Blocks { dims: [ns, nq, n, f], src_strides: [seed_stride, critic_stride, f], dst_strides: out_strides, value: 0.0 };
+        let blocks = Blocks {
+            dims: [ns, nq, n, f],
+            src_strides: [seed_stride, critic_stride, f],
+            dst_strides: out_strides,
+            value: 0.0,
+        };
         be.copy_blocks(Some(&hs), &xq, &blocks);
         // ... then the seed's actions
-        let blocks = Blocks { dims: [ns, nq, n, ad], src_strides: [n * ad, 0, ad], dst_strides: out_strides, value: 0.0 };
+        let blocks =
+            Blocks { dims: [ns, nq, n, ad], src_strides: [n * ad, 0, ad], dst_strides: out_strides, value: 0.0 };
         be.copy_blocks(Some(&a.sub(0, &[ns * n * ad])), &xq.sub(f, &[xq.len() - f]), &blocks);
         xq
     }
@@ -511,8 +516,10 @@ impl<B: Backend> Agent<B> {
         let enc_lr = cfg.encoder_lr.unwrap_or(cfg.lr);
         let alpha: Vec<f64> = (0..ns).map(|s| self.alpha(s)).collect();
         let sb: Vec<SeedBatch> = batches.iter().map(|x| SeedBatch::new(*x, n)).collect();
-        let mut out: Vec<SeedUpdate> =
-            batches.iter().map(|x| if x.is_some() { SeedUpdate::Stats(Default::default()) } else { SeedUpdate::Skipped }).collect();
+        let mut out: Vec<SeedUpdate> = batches
+            .iter()
+            .map(|x| if x.is_some() { SeedUpdate::Stats(Default::default()) } else { SeedUpdate::Skipped })
+            .collect();
         let live = |out: &[SeedUpdate], s: usize| matches!(out[s], SeedUpdate::Stats(_));
 
         // the batches: one write per tensor
@@ -535,8 +542,7 @@ impl<B: Backend> Agent<B> {
         upload32(be, &obs, &x_host);
         let obs_q = if enc_kind == Encoder::PerNetwork {
             let per = (t + 1) * b * self.in_dim;
-            let rep: Vec<f32> =
-                (0..ns * nq).flat_map(|md| x_host[(md / nq) * per..][..per].iter().copied()).collect();
+            let rep: Vec<f32> = (0..ns * nq).flat_map(|md| x_host[(md / nq) * per..][..per].iter().copied()).collect();
             let o = self.obs_q.sub(0, &[ns * nq, t + 1, b, self.in_dim]);
             upload32(be, &o, &rep);
             o
@@ -581,9 +587,9 @@ impl<B: Backend> Agent<B> {
                 if rule == Rule::Td3 {
                     let c = cfg.target_noise_clip;
                     for s in 0..ns {
-            if !live(&out, s) {
-                continue;
-            }
+                        if !live(&out, s) {
+                            continue;
+                        }
                         let eps = self.normals(s, n * ad);
                         for (a, e) in a_next[s * n * ad..][..n * ad].iter_mut().zip(&eps) {
                             *a = (*a + (cfg.target_noise * e).clamp(-c, c)).clamp(-1.0, 1.0);
@@ -594,9 +600,9 @@ impl<B: Backend> Agent<B> {
             Rule::Sac => {
                 let o = host(be, &self.actor.mlp.forward(be, &self.actor.ps, &next_in, n, &self.actor.aux));
                 for s in 0..ns {
-            if !live(&out, s) {
-                continue;
-            }
+                    if !live(&out, s) {
+                        continue;
+                    }
                     let eps = self.normals(s, n * ad);
                     let (a, lp) = self.squash(&o[s * n * 2 * ad..][..n * 2 * ad], &eps, n);
                     a_next[s * n * ad..][..n * ad].copy_from_slice(&a);
@@ -645,7 +651,8 @@ impl<B: Backend> Agent<B> {
                 continue;
             }
             let qs = &q[s * nq * n..][..nq * n];
-            let mut st = UpdateStats { qf1_values: masked_mean(&qs[..n], w), qf1_loss: losses[0], ..Default::default() };
+            let mut st =
+                UpdateStats { qf1_values: masked_mean(&qs[..n], w), qf1_loss: losses[0], ..Default::default() };
             if nq == 2 {
                 st.qf2_values = Some(masked_mean(&qs[n..], w));
                 st.qf2_loss = Some(losses[1]);
@@ -671,7 +678,12 @@ impl<B: Backend> Agent<B> {
             let (seq, bf) = ((t + 1) * b * f, b * f);
             be.copy_blocks(None, &dfeat.sub(t * bf, &[m * seq - t * bf]), &Blocks::rows(m, bf, 0, seq));
             // rows 0..T of every module: the critic input's summary columns
-            let rows = Blocks { dims: [1, m, n, f], src_strides: [0, n * (f + ad), f + ad], dst_strides: [0, seq, f], value: 0.0 };
+            let rows = Blocks {
+                dims: [1, m, n, f],
+                src_strides: [0, n * (f + ad), f + ad],
+                dst_strides: [0, seq, f],
+                value: 0.0,
+            };
             if m == ns * nq {
                 be.copy_blocks(Some(&dxq), &dfeat, &rows);
             } else {
@@ -1059,15 +1071,25 @@ impl<B: Backend> Agent<B> {
                 host(be, &ps.values)
             };
             for (s, slot) in bad.iter_mut().enumerate() {
-                let finite = if ns == 1 { all[0].is_finite() } else { ps.group_slice(&all, s, ns).iter().all(|x| x.is_finite()) };
+                let finite = if ns == 1 {
+                    all[0].is_finite()
+                } else {
+                    ps.group_slice(&all, s, ns).iter().all(|x| x.is_finite())
+                };
                 if slot.is_none() && !finite {
-                    *slot = Some(format!("{name} parameters are not finite after update {}: training diverged", self.updates));
+                    *slot = Some(format!(
+                        "{name} parameters are not finite after update {}: training diverged",
+                        self.updates
+                    ));
                 }
             }
         }
         for (s, slot) in bad.iter_mut().enumerate() {
             if slot.is_none() && !self.log_alpha[s].is_finite() {
-                *slot = Some(format!("log alpha is {} after update {}: training diverged", self.log_alpha[s], self.updates));
+                *slot = Some(format!(
+                    "log alpha is {} after update {}: training diverged",
+                    self.log_alpha[s], self.updates
+                ));
             }
         }
         bad

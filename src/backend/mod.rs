@@ -148,7 +148,12 @@ pub struct Blocks {
 impl Blocks {
     /// `count` blocks of `len` contiguous elements, `src_stride` / `dst_stride` apart.
     pub fn rows(count: usize, len: usize, src_stride: usize, dst_stride: usize) -> Blocks {
-        Blocks { dims: [1, 1, count, len], src_strides: [0, 0, src_stride], dst_strides: [0, 0, dst_stride], value: 0.0 }
+        Blocks {
+            dims: [1, 1, count, len],
+            src_strides: [0, 0, src_stride],
+            dst_strides: [0, 0, dst_stride],
+            value: 0.0,
+        }
     }
     pub fn elements(&self) -> usize {
         self.dims.iter().product()

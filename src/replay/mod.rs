@@ -230,7 +230,12 @@ impl EpisodeBuffer {
         ];
         if let Some(o) = &self.open {
             let f = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
-            arrays.extend([("open_obs", f(&o.obs)), ("open_act", f(&o.act)), ("open_rew", f(&o.rew)), ("open_done", f(&o.done))]);
+            arrays.extend([
+                ("open_obs", f(&o.obs)),
+                ("open_act", f(&o.act)),
+                ("open_rew", f(&o.rew)),
+                ("open_done", f(&o.done)),
+            ]);
         }
         crate::store::write_arrays(path, &arrays, meta)
     }

@@ -138,7 +138,11 @@ pub fn valid_steps(run_dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
         }
     }
     if out.is_empty() {
-        bail!("{}: no valid checkpoint to resume from, every checkpoint is corrupt: {}", run_dir.display(), skipped.join("; "));
+        bail!(
+            "{}: no valid checkpoint to resume from, every checkpoint is corrupt: {}",
+            run_dir.display(),
+            skipped.join("; ")
+        );
     }
     for e in &skipped {
         eprintln!("warning: skipping checkpoint: {e}");

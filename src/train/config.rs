@@ -182,7 +182,10 @@ impl Config {
         // seeds as a list or a range string ("0-4", "0,3,7")
         if let Some(toml::Value::String(spec)) = table.get("seeds") {
             let v = parse_seeds(spec)?;
-            table.insert("seeds".into(), toml::Value::Array(v.into_iter().map(|s| toml::Value::Integer(s as i64)).collect()));
+            table.insert(
+                "seeds".into(),
+                toml::Value::Array(v.into_iter().map(|s| toml::Value::Integer(s as i64)).collect()),
+            );
         }
         // optional keys set to "none" turn off
         for k in OPTIONAL_KEYS {
@@ -319,12 +322,14 @@ impl Config {
 
 /// Seeds as `0-4` (inclusive range), `0,3,7`, or a mix (`0-2,7`).
 pub fn parse_seeds(spec: &str) -> Result<Vec<u64>> {
-    let bad = |p: &str| anyhow!("seeds '{spec}': '{p}' is not a seed or a range like 0-4 (seeds are non-negative integers)");
+    let bad =
+        |p: &str| anyhow!("seeds '{spec}': '{p}' is not a seed or a range like 0-4 (seeds are non-negative integers)");
     let mut out = Vec::new();
     for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
         match part.split_once('-') {
             Some((a, b)) => {
-                let (a, b): (u64, u64) = (a.trim().parse().map_err(|_| bad(part))?, b.trim().parse().map_err(|_| bad(part))?);
+                let (a, b): (u64, u64) =
+                    (a.trim().parse().map_err(|_| bad(part))?, b.trim().parse().map_err(|_| bad(part))?);
                 if b < a {
                     bail!("seeds '{spec}': the range {part} is empty");
                 }

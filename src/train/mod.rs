@@ -105,7 +105,6 @@ enum Replay {
     Transitions(TransitionBuffer),
 }
 
-
 /// Seed of training episode `i` (every episode is reseeded, so a resumed run replays exactly).
 fn episode_seed(seed: u64, i: u64) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(i.wrapping_mul(0xBF58_476D_1CE4_E5B9)) ^ 0x7EA1
@@ -263,9 +262,8 @@ pub fn seed_dir_name(seed: u64) -> String {
 
 /// The seed folders trained together with `dir` (its `batch.json`), else just `dir`.
 fn batch_members(dir: &Path) -> Vec<PathBuf> {
-    let listed = std::fs::read_to_string(dir.join("batch.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<Vec<String>>(&t).ok());
+    let listed =
+        std::fs::read_to_string(dir.join("batch.json")).ok().and_then(|t| serde_json::from_str::<Vec<String>>(&t).ok());
     match (listed, dir.parent()) {
         (Some(names), Some(parent)) if names.len() > 1 => names.iter().map(|n| parent.join(n)).collect(),
         _ => vec![dir.to_path_buf()],
@@ -871,4 +869,3 @@ fn run_metadata<B: Backend>(be: &B, cfg: &Config) -> std::collections::BTreeMap<
     .map(|(k, v)| (k.to_string(), v))
     .collect()
 }
-

@@ -15,9 +15,8 @@ use rayon::prelude::*;
 
 use super::view::{Storage, View};
 use super::{
-    Blocks,
-    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Gemm, GemmGeometry, RnnBackward,
-    RnnForward, RnnShape, Scalar, TensorView, Unary,
+    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Blocks, Gemm, GemmGeometry,
+    RnnBackward, RnnForward, RnnShape, Scalar, TensorView, Unary,
 };
 
 /// Host memory shared by views.
