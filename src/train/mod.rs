@@ -624,8 +624,7 @@ fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: bool) -> Result<
     let mut live_dirs = Vec::new();
     let mut failed = Vec::new();
     for d in dirs {
-        let cfg = Config::resolve(None, None, Some(&d.join("config.toml")), &[])
-            .with_context(|| format!("{}: not a run directory", d.display()))?;
+        let cfg = Config::of_run(d)?;
         if d.join("failed.txt").exists() {
             let why = std::fs::read_to_string(d.join("failed.txt")).unwrap_or_default();
             eprintln!("{}: seed {} diverged earlier ({}); not resumed", d.display(), cfg.seed, why.trim());
