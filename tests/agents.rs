@@ -172,7 +172,8 @@ fn sac_alpha_takes_one_adam_step_on_the_entropy_gap() {
     // ∂L/∂log α = E[−log π] − H̄ = entropy + |A|; Adam's first step is lr·g/(|g| + eps)
     let g = st.entropy.unwrap() + ad as f64;
     let want = -cfg.lr * g / (g.abs() + 1e-8);
-    assert!((agent.log_alpha[0] - want).abs() < 1e-12, "log alpha {} vs {want}", agent.log_alpha[0]);
+    let la = agent.log_alpha(&be, 0);
+    assert!((la - want).abs() < 1e-12, "log alpha {la} vs {want}");
     assert!((st.alpha.unwrap() - want.exp()).abs() < 1e-12);
     assert!((st.alpha_loss.unwrap() - 0.0).abs() < 1e-12, "α loss uses the pre-update log α = 0");
 }
@@ -464,7 +465,8 @@ fn batched_seeds_match_one_agent_per_seed() {
             for round in batches {
                 let d0 = counts.map(|c| c()).unwrap_or(0);
                 let refs: Vec<Option<&Batch>> = round.iter().map(Some).collect();
-                for r in batched.update_seeds(be, &refs, true) {
+                batched.update_seeds(be, &refs, true);
+                for r in batched.take_stats(be) {
                     assert!(matches!(r, rocp_gpu::algo::agent::SeedUpdate::Stats(_)), "{r:?}");
                 }
                 let d1 = counts.map(|c| c()).unwrap_or(0);
@@ -488,11 +490,55 @@ fn batched_seeds_match_one_agent_per_seed() {
                     let want: Vec<f64> = be.read(&ps1.values).into_iter().map(|x| x.to_f64()).collect();
                     assert_close(&format!("{:?} seed {s} {role}", cfg.encoder), &mine, &want, tol);
                 }
-                assert!((batched.log_alpha[s] - one.log_alpha[0]).abs() <= tol * one.log_alpha[0].abs().max(1.0));
+                let (la, la1) = (batched.log_alpha(be, s), one.log_alpha(be, 0));
+                assert!((la - la1).abs() <= tol * la1.abs().max(1.0), "seed {s}: log alpha {la} vs {la1}");
             }
         }
         let dims = (od, ad, tm, bm);
         check(&cpu, &cfg, dims, &seeds, &batches, 1e-12, None);
         check(&gpu, &cfg, dims, &seeds, &batches, 1e-4, Some(&|| gpu.dispatch_count()));
+    }
+}
+
+#[test]
+fn an_update_on_wgpu_is_one_write_one_submission_and_no_readback() {
+    // the whole update runs on the device: the batch goes up in one write, the work in one
+    // submission, and nothing comes back until the statistics are read (once per window)
+    let gpu = test_gpu();
+    let mut rng = Rng::fresh("one submission");
+    let (od, ad, t) = (3, 1, 5);
+    for id in ["rsac", "rsac-share", "rtd3", "rdpg", "sac", "td3", "ddpg"] {
+        let cfg = small(id);
+        let (tm, bm) = if cfg.recurrent() { (t, 2) } else { (1, 16) };
+        let mut agent = Agent::new_seeds(&gpu, cfg.clone(), od, ad, tm, bm, &[rng.next_u64(), rng.next_u64()]);
+        let round: Vec<Batch> = (0..2)
+            .map(|s| {
+                if cfg.recurrent() {
+                    episodes(&mut rng, t, 2 + s, od, ad, 0.0)
+                } else {
+                    transitions(&mut rng, bm, od, ad)
+                }
+            })
+            .collect();
+        let refs: Vec<Option<&Batch>> = round.iter().map(Some).collect();
+        agent.update_seeds(&gpu, &refs, true); // pipelines and bind groups are made here
+        let (x0, s0) = (gpu.transfers(), gpu.submit_count());
+        let n = 4;
+        for _ in 0..n {
+            agent.update_seeds(&gpu, &refs, true);
+        }
+        let (x1, s1) = (gpu.transfers(), gpu.submit_count());
+        assert_eq!(x1.reads - x0.reads, 0, "{id}: readbacks in {n} updates");
+        assert_eq!(x1.writes - x0.writes, n, "{id}: writes in {n} updates");
+        assert_eq!(s1 - s0, n, "{id}: submissions in {n} updates");
+        // and the statistics of the window come back in one read
+        let stats = agent.take_stats(&gpu);
+        assert_eq!(gpu.transfers().reads - x1.reads, 1, "{id}: one read for the window");
+        for st in stats {
+            match st {
+                rocp_gpu::algo::agent::SeedUpdate::Stats(s) => assert!(s.qf1_loss.is_finite(), "{id}: {s:?}"),
+                other => panic!("{id}: {other:?}"),
+            }
+        }
     }
 }

@@ -17,20 +17,20 @@
 //! statistics. The kernels treat modules independently, so seed `s` of a batched agent
 //! computes exactly what a one-seed agent of seed `s` computes (tests/seeds.rs).
 //!
-//! Networks, their backward passes and Adam run on the backend; the loss algebra (a few
-//! thousand numbers per seed) runs on the host in f64.
+//! Everything runs on the backend: networks, their backward passes, Adam, and the loss algebra
+//! (`backend::losses`: targets, losses and their gradients, the temperature, statistics). An
+//! update uploads the batches in one write and reads nothing back; the statistics and
+//! divergence flags of an evaluation window are read once, by [`Agent::take_stats`].
 
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 
 use super::{AgentConfig, Encoder, Rule};
+use crate::backend::losses::{self, stat, AlphaStep, LossShape, SacGrad};
 use crate::backend::{Act, Backend, Binary, Blocks, Scalar, TensorView};
 use crate::nn::{HostRng, Mlp, MlpWork, Params, ParamsBuilder, Rnn, RnnState, RnnWork};
 use crate::replay::Batch;
-
-const LOG_STD_MIN: f64 = -20.0;
-const LOG_STD_MAX: f64 = 2.0;
 
 /// A summarizer with its optional target.
 struct Enc<B: Backend> {
@@ -69,18 +69,64 @@ pub struct UpdateStats {
     pub entropy: Option<f64>,
 }
 
-/// One seed's SAC sample on the host: the head's output, the noise, the squashed actions and
-/// their log-probabilities.
-type Squashed = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>);
-
-/// What one seed got from a batched update.
+/// What one seed's updates since the last [`Agent::take_stats`] left.
 #[derive(Clone, Debug)]
 pub enum SeedUpdate {
     /// The seed had no batch (stopped, or nothing to sample yet): its networks got no gradient.
     Skipped,
+    /// The means of its statistics over those updates.
     Stats(UpdateStats),
     /// A loss became non-finite; the message names it and the update.
     Diverged(String),
+}
+
+/// Which noise an update draws (each has its own counter range per update).
+#[derive(Clone, Copy)]
+enum Noise {
+    /// TD3's target smoothing or SAC's next-action sample.
+    Target = 0,
+    /// SAC's sample of the current actions.
+    Actor = 1,
+}
+
+/// The Philox counter of update `u`'s noise `which`: every update and purpose owns 2^30
+/// numbers of the seed's stream, so no draw depends on batch sizes.
+fn noise_counter(u: u64, which: Noise) -> u64 {
+    (u << 32) | ((which as u64) << 30)
+}
+
+/// The noise stream of a seed (from its agent seed).
+fn noise_key(seed: u64) -> u64 {
+    let mut z = seed ^ 0x6e6f_6973_655f_6b65;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The message of a seed's recorded divergence, if any (a row of the statistics).
+fn divergence(row: &[f64]) -> Option<String> {
+    let at = row[stat::DIVERGED_AT];
+    if at == 0.0 {
+        return None;
+    }
+    let (what, value) = (row[stat::DIVERGED_WHAT] as usize, row[stat::DIVERGED_VALUE]);
+    let name = match what {
+        3 => "actor loss".to_string(),
+        k => format!("critic {k} loss"),
+    };
+    Some(format!("{name} is {value} at update {at}: training diverged"))
+}
+
+/// One update's batches on the device: views of the upload buffer (`obs_q`: the observations
+/// once per critic module, for per-network critic summarizers; else `obs`).
+struct BatchViews<B: Backend> {
+    obs: B::Tensor,
+    obs_q: B::Tensor,
+    act: B::Tensor,
+    rew: B::Tensor,
+    done: B::Tensor,
+    w: B::Tensor,
+    w_alpha: B::Tensor,
 }
 
 /// A frozen copy of one seed's acting networks, with its own recurrent state (reset per episode).
@@ -151,18 +197,28 @@ pub struct Agent<B: Backend> {
     shared: Option<Enc<B>>,
     actor: Head<B>,
     critic: Head<B>,
-    /// Per seed.
-    pub log_alpha: Vec<f64>,
-    alpha_adam: Vec<(f64, f64, u32)>,
+    /// Per seed `[S]`: log of the temperature, on the device.
+    log_alpha: B::Tensor,
+    /// Per seed `[S, 3]`: Adam's m, v and step count of log α.
+    alpha_opt: B::Tensor,
+    /// Per seed `[S, stat::WIDTH]`: the window's statistics and divergence flag.
+    stats: B::Tensor,
+    /// Per seed `[S, 4]`: the key of its update-noise stream (`losses::key_words`).
+    noise_keys: B::Tensor,
+    /// Per seed: exploration noise while acting.
     rng: Vec<HostRng>,
     /// Updates taken (the seeds update in lockstep).
     pub updates: u64,
     // device scratch, sized for t_max x b_max per seed
-    obs: B::Tensor,
+    /// The per-update upload: obs, actions, rewards, done flags, loss weights (`upload_batches`).
+    batch: B::Tensor,
     /// The encoder input once per critic module (per-network critic summarizers).
     obs_q: B::Tensor,
-    act: B::Tensor,
     act_next: B::Tensor,
+    eps: B::Tensor,
+    y: B::Tensor,
+    logp: B::Tensor,
+    logp_next: B::Tensor,
     xq: B::Tensor,
     dq: B::Tensor,
     dxq: B::Tensor,
@@ -183,8 +239,8 @@ fn upload<B: Backend>(be: &B, t: &B::Tensor, v: &[f64]) {
     be.write(t, &v.iter().map(|&x| B::Elem::from_f64(x)).collect::<Vec<_>>());
 }
 
-fn upload32<B: Backend>(be: &B, t: &B::Tensor, v: &[f32]) {
-    be.write(t, &v.iter().map(|&x| B::Elem::from_f64(x as f64)).collect::<Vec<_>>());
+fn from_f64<B: Backend>(be: &B, v: &[f64], shape: &[usize]) -> B::Tensor {
+    be.from_host(&v.iter().map(|&x| B::Elem::from_f64(x)).collect::<Vec<_>>(), shape)
 }
 
 impl<B: Backend> Enc<B> {
@@ -206,32 +262,38 @@ impl<B: Backend> Head<B> {
     }
 }
 
-/// One seed's batch on the host, padded to the update's `T` steps.
+/// One seed's per-cell values on the host, padded to the update's `T` steps (zeros for a seed
+/// without a batch, which makes every loss op skip it).
 struct SeedBatch {
     rew: Vec<f64>,
     done: Vec<f64>,
-    mask: Vec<f32>,
     /// Loss weights: mask / number of valid cells.
     w: Vec<f64>,
+    /// The temperature loss's weights: `w` (masked), or, as the reference, uniform over every
+    /// cell of the seed's padded batch (up to its longest episode).
+    w_alpha: Vec<f64>,
 }
 
 impl SeedBatch {
-    fn new(batch: Option<&Batch>, n: usize) -> SeedBatch {
+    fn new(batch: Option<&Batch>, n: usize, b: usize, masked_alpha: bool) -> SeedBatch {
         let pad = |v: &[f32]| {
             let mut o: Vec<f64> = v.iter().map(|&x| x as f64).collect();
             o.resize(n, 0.0);
             o
         };
-        match batch {
-            None => SeedBatch { rew: vec![0.0; n], done: vec![0.0; n], mask: vec![0.0; n], w: vec![0.0; n] },
-            Some(b) => {
-                let mut mask = b.mask.clone();
-                mask.resize(n, 0.0);
-                let msum: f64 = mask.iter().map(|&m| m as f64).sum();
-                let w = mask.iter().map(|&m| m as f64 / msum.max(1.0)).collect();
-                SeedBatch { rew: pad(&b.rew), done: pad(&b.done), mask, w }
-            }
-        }
+        let Some(bt) = batch else {
+            return SeedBatch { rew: vec![0.0; n], done: vec![0.0; n], w: vec![0.0; n], w_alpha: vec![0.0; n] };
+        };
+        let mask = pad(&bt.mask);
+        let msum: f64 = mask.iter().sum();
+        let w: Vec<f64> = mask.iter().map(|&m| m / msum.max(1.0)).collect();
+        let w_alpha = if masked_alpha {
+            w.clone()
+        } else {
+            let valid = mask.iter().rposition(|&m| m > 0.0).map(|i| i / b + 1).unwrap_or(0) * b;
+            (0..n).map(|i| if i < valid { 1.0 / valid as f64 } else { 0.0 }).collect()
+        };
+        SeedBatch { rew: pad(&bt.rew), done: pad(&bt.done), w, w_alpha }
     }
 }
 
@@ -336,13 +398,19 @@ impl<B: Backend> Agent<B> {
         let z = |n: usize| be.zeros(&[n.max(1)]);
         let fa = feat + act_dim;
         let per_net_q = cfg.encoder == Encoder::PerNetwork;
+        let keys: Vec<f64> = seeds.iter().flat_map(|&s| losses::key_words(noise_key(s))).collect();
         Agent {
-            log_alpha: vec![cfg.alpha_init.ln(); ns],
-            alpha_adam: vec![(0.0, 0.0, 0); ns],
-            obs: z(ns * (t_max + 1) * b_max * in_dim),
+            log_alpha: from_f64(be, &vec![cfg.alpha_init.ln(); ns], &[ns]),
+            alpha_opt: z(3 * ns),
+            stats: z(ns * stat::WIDTH),
+            noise_keys: from_f64(be, &keys, &[ns, 4]),
+            batch: z(ns * (t_max + 1) * b_max * in_dim + ns * rows * (act_dim + 4)),
             obs_q: z(if per_net_q { ns * nq * (t_max + 1) * b_max * in_dim } else { 1 }),
-            act: z(ns * rows * act_dim),
             act_next: z(ns * rows * act_dim),
+            eps: z(ns * rows * act_dim),
+            y: z(ns * rows),
+            logp: z(ns * rows),
+            logp_next: z(ns * rows),
             xq: z(ns * nq * rows * fa),
             dq: z(ns * nq * rows),
             dxq: z(ns * nq * rows * fa),
@@ -378,8 +446,13 @@ impl<B: Backend> Agent<B> {
     }
 
     /// Seed `s`'s temperature.
-    pub fn alpha(&self, s: usize) -> f64 {
-        self.log_alpha[s].exp()
+    pub fn alpha(&self, be: &B, s: usize) -> f64 {
+        self.log_alpha(be, s).exp()
+    }
+
+    /// Seed `s`'s log temperature (a read from the device).
+    pub fn log_alpha(&self, be: &B, s: usize) -> f64 {
+        host(be, &self.log_alpha.sub(s, &[1]))[0]
     }
 
     /// The encoder input of a batch: observations, with the previous action appended when
@@ -449,31 +522,7 @@ impl<B: Backend> Agent<B> {
         }
     }
 
-    /// Squash a Gaussian head's output `[n, 2A]` (mean, log σ) with noise `eps`:
-    /// `a = tanh(μ + σ ε)` and `log π(a)` with the tanh correction.
-    fn squash(&self, out: &[f64], eps: &[f64], n: usize) -> (Vec<f64>, Vec<f64>) {
-        let ad = self.act_dim;
-        let mut a = vec![0.0; n * ad];
-        let mut logp = vec![0.0; n];
-        for i in 0..n {
-            for d in 0..ad {
-                let mu = out[i * 2 * ad + d];
-                let ls = out[i * 2 * ad + ad + d].clamp(LOG_STD_MIN, LOG_STD_MAX);
-                let e = eps[i * ad + d];
-                let u = mu + ls.exp() * e;
-                a[i * ad + d] = u.tanh();
-                // log N(u; μ, σ) − 2(log 2 − u − softplus(−2u))
-                let softplus = (-2.0 * u).max(0.0) + (1.0 + (-(2.0 * u).abs()).exp()).ln();
-                logp[i] += -0.5 * e * e
-                    - ls
-                    - 0.5 * std::f64::consts::TAU.ln()
-                    - 2.0 * (std::f64::consts::LN_2 - u - softplus);
-            }
-        }
-        (a, logp)
-    }
-
-    /// `n` standard normals from seed `s`'s generator.
+    /// `n` standard normals from seed `s`'s acting generator.
     fn normals(&mut self, s: usize, n: usize) -> Vec<f64> {
         (0..n).map(|_| self.rng[s].normal()).collect()
     }
@@ -482,30 +531,88 @@ impl<B: Backend> Agent<B> {
         ps.adam(be, lr as f32, clip.map(|c| c as f32), scratch);
     }
 
-    /// One gradient update of a one-seed agent on `batch`.
+    /// One gradient update of a one-seed agent on `batch`, and its statistics.
     pub fn update(&mut self, be: &B, batch: &Batch) -> Result<UpdateStats> {
         self.update_with(be, batch, true)
     }
 
-    /// One update of a one-seed agent; with `train_actor = false` only the critics (and their
+    /// One update of a one-seed agent and its statistics (those of every update since the
+    /// last [`Agent::take_stats`]); with `train_actor = false` only the critics (and their
     /// summarizers) and the targets step (tests use it to check which networks each loss
     /// reaches).
     pub fn update_with(&mut self, be: &B, batch: &Batch, train_actor: bool) -> Result<UpdateStats> {
         assert_eq!(self.seeds, 1, "update of a batched agent: use update_seeds");
-        match self.update_seeds(be, &[Some(batch)], train_actor).remove(0) {
+        self.update_seeds(be, &[Some(batch)], train_actor);
+        match self.take_stats(be).remove(0) {
             SeedUpdate::Stats(s) => Ok(s),
             SeedUpdate::Diverged(msg) => bail!(msg),
             SeedUpdate::Skipped => unreachable!("a batch was given"),
         }
     }
 
-    /// One update of every seed on its own batch (`None`: the seed gets no gradient and no
-    /// statistics). Batches must have the same `b`; shorter ones are padded to the longest.
-    pub fn update_seeds(&mut self, be: &B, batches: &[Option<&Batch>], train_actor: bool) -> Vec<SeedUpdate> {
+    /// The replay batches of every seed in one write (obs, actions, rewards, done flags and
+    /// loss weights, padded to `t` steps), as views of the upload buffer.
+    fn upload_batches(&self, be: &B, batches: &[Option<&Batch>], t: usize, b: usize) -> BatchViews<B> {
+        let (ns, n, ad, nq) = (self.seeds, t * b, self.act_dim, self.cfg.critics());
+        let obs_len = ns * (t + 1) * b * self.in_dim;
+        let mut x: Vec<f64> = Vec::with_capacity(obs_len + ns * n * (ad + 4));
+        for bt in batches {
+            match bt {
+                Some(bt) => x.extend(self.encoder_input(bt, t).iter().map(|&v| v as f64)),
+                None => x.resize(x.len() + (t + 1) * b * self.in_dim, 0.0),
+            }
+        }
+        for bt in batches {
+            let start = x.len();
+            if let Some(bt) = bt {
+                x.extend(bt.act.iter().map(|&v| v as f64));
+            }
+            x.resize(start + n * ad, 0.0);
+        }
+        let sb: Vec<SeedBatch> =
+            batches.iter().map(|bt| SeedBatch::new(*bt, n, b, self.cfg.masked_alpha_loss)).collect();
+        let fields: [fn(&SeedBatch) -> &Vec<f64>; 4] = [|s| &s.rew, |s| &s.done, |s| &s.w, |s| &s.w_alpha];
+        for field in fields {
+            sb.iter().for_each(|s| x.extend_from_slice(field(s)));
+        }
+        upload(be, &self.batch.sub(0, &[x.len()]), &x);
+        let mut at = 0;
+        let mut view = |shape: &[usize]| {
+            let v = self.batch.sub(at, shape);
+            at += v.len();
+            v
+        };
+        let obs = view(&[ns, t + 1, b, self.in_dim]);
+        let act = view(&[ns, n, ad]);
+        let (rew, done, w, w_alpha) = (view(&[ns, n]), view(&[ns, n]), view(&[ns, n]), view(&[ns, n]));
+        // per-network critic summarizers read the seed's observations once per critic
+        let obs_q = if self.cfg.encoder == Encoder::PerNetwork {
+            let per = (t + 1) * b * self.in_dim;
+            let o = self.obs_q.sub(0, &[ns * nq, t + 1, b, self.in_dim]);
+            let rep = Blocks {
+                dims: [ns, nq, 1, per],
+                src_strides: [per, 0, 0],
+                dst_strides: [nq * per, per, 0],
+                value: 0.0,
+            };
+            be.copy_blocks(Some(&obs), &o, &rep);
+            o
+        } else {
+            obs.clone()
+        };
+        BatchViews { obs, obs_q, act, rew, done, w, w_alpha }
+    }
+
+    /// One update of every seed on its own batch (`None`: the seed gets no gradient and adds
+    /// nothing to its statistics). Batches must have the same `b`; shorter ones are padded to
+    /// the longest. The batch goes up in one write and nothing comes back: statistics and
+    /// divergence flags stay on the device until [`Agent::take_stats`], and the recorded work
+    /// is submitted once at the end.
+    pub fn update_seeds(&mut self, be: &B, batches: &[Option<&Batch>], train_actor: bool) {
         let ns = self.seeds;
         assert_eq!(batches.len(), ns, "one batch (or None) per seed");
         let Some(b) = batches.iter().flatten().map(|x| x.b).next() else {
-            return vec![SeedUpdate::Skipped; ns];
+            return;
         };
         let t = batches.iter().flatten().map(|x| x.t).max().unwrap();
         assert!(batches.iter().flatten().all(|x| x.b == b), "batches of different sizes");
@@ -514,215 +621,83 @@ impl<B: Backend> Agent<B> {
         let (rule, enc_kind) = (self.cfg.rule, self.cfg.encoder);
         let cfg = self.cfg.clone();
         let enc_lr = cfg.encoder_lr.unwrap_or(cfg.lr);
-        let alpha: Vec<f64> = (0..ns).map(|s| self.alpha(s)).collect();
-        let sb: Vec<SeedBatch> = batches.iter().map(|x| SeedBatch::new(*x, n)).collect();
-        let mut out: Vec<SeedUpdate> = batches
-            .iter()
-            .map(|x| if x.is_some() { SeedUpdate::Stats(Default::default()) } else { SeedUpdate::Skipped })
-            .collect();
-        let live = |out: &[SeedUpdate], s: usize| matches!(out[s], SeedUpdate::Stats(_));
-
-        // the batches: one write per tensor
-        let mut x_host = Vec::with_capacity(ns * (t + 1) * b * self.in_dim);
-        let mut a_host = Vec::with_capacity(ns * n * ad);
-        for x in batches {
-            match x {
-                Some(bt) => {
-                    x_host.extend(self.encoder_input(bt, t));
-                    a_host.extend_from_slice(&bt.act);
-                    a_host.resize(a_host.len() + (n * ad - bt.act.len()), 0.0);
-                }
-                None => {
-                    x_host.resize(x_host.len() + (t + 1) * b * self.in_dim, 0.0);
-                    a_host.resize(a_host.len() + n * ad, 0.0);
-                }
-            }
-        }
-        let obs = self.obs.sub(0, &[ns, t + 1, b, self.in_dim]);
-        upload32(be, &obs, &x_host);
-        let obs_q = if enc_kind == Encoder::PerNetwork {
-            let per = (t + 1) * b * self.in_dim;
-            let rep: Vec<f32> = (0..ns * nq).flat_map(|md| x_host[(md / nq) * per..][..per].iter().copied()).collect();
-            let o = self.obs_q.sub(0, &[ns * nq, t + 1, b, self.in_dim]);
-            upload32(be, &o, &rep);
-            o
-        } else {
-            obs.clone()
-        };
-        let act = self.act.sub(0, &[ns, n, ad]);
-        upload32(be, &act, &a_host);
+        let sh = LossShape { seeds: ns, critics: nq, rows: n, act: ad };
+        let bt = self.upload_batches(be, batches, t, b);
+        let (obs, obs_q) = (&bt.obs, &bt.obs_q);
 
         // 1. summaries (online passes keep activations for BPTT)
         let h_q = match enc_kind {
             Encoder::None => obs.clone(),
-            Encoder::PerNetwork => Self::summaries(be, self.critic_enc.as_ref().unwrap(), false, &obs_q, t, b, true),
-            Encoder::Shared => Self::summaries(be, self.shared.as_ref().unwrap(), false, &obs, t, b, true),
+            Encoder::PerNetwork => Self::summaries(be, self.critic_enc.as_ref().unwrap(), false, obs_q, t, b, true),
+            Encoder::Shared => Self::summaries(be, self.shared.as_ref().unwrap(), false, obs, t, b, true),
         };
         let h_pi = match enc_kind {
             Encoder::None => obs.clone(),
-            Encoder::PerNetwork => Self::summaries(be, self.actor_enc.as_ref().unwrap(), false, &obs, t, b, true),
+            Encoder::PerNetwork => Self::summaries(be, self.actor_enc.as_ref().unwrap(), false, obs, t, b, true),
             Encoder::Shared => h_q.clone(), // detached: the actor never trains the shared summarizer
         };
         let h_q_targ = match enc_kind {
             Encoder::None => obs.clone(),
-            Encoder::PerNetwork => Self::summaries(be, self.critic_enc.as_ref().unwrap(), true, &obs_q, t, b, false),
-            Encoder::Shared => Self::summaries(be, self.shared.as_ref().unwrap(), true, &obs, t, b, false),
+            Encoder::PerNetwork => Self::summaries(be, self.critic_enc.as_ref().unwrap(), true, obs_q, t, b, false),
+            Encoder::Shared => Self::summaries(be, self.shared.as_ref().unwrap(), true, obs, t, b, false),
         };
         let h_pi_targ = match (enc_kind, rule) {
             (Encoder::None, _) => obs.clone(),
             (Encoder::PerNetwork, Rule::Sac) => h_pi.clone(),
-            (Encoder::PerNetwork, _) => Self::summaries(be, self.actor_enc.as_ref().unwrap(), true, &obs, t, b, false),
+            (Encoder::PerNetwork, _) => Self::summaries(be, self.actor_enc.as_ref().unwrap(), true, obs, t, b, false),
             (Encoder::Shared, _) => h_q_targ.clone(),
         };
 
-        // 2. target y
+        // 2. target y = r + γ(1−d)(min_k Q'_k(h'_next, a') − α log π(a'|h_next))
         let next_in = self.seq_rows(be, &h_pi_targ, 1, t, b, &self.next);
-        let mut a_next = vec![0.0; ns * n * ad];
-        let mut logp_next = vec![0.0; ns * n];
-        match rule {
-            Rule::Ddpg | Rule::Td3 => {
-                let targ = self.actor.targ.as_ref().unwrap();
-                let mu = host(be, &self.actor.mlp.forward(be, targ, &next_in, n, &self.actor.aux));
-                a_next.copy_from_slice(&mu);
-                if rule == Rule::Td3 {
-                    let c = cfg.target_noise_clip;
-                    for s in 0..ns {
-                        if !live(&out, s) {
-                            continue;
-                        }
-                        let eps = self.normals(s, n * ad);
-                        for (a, e) in a_next[s * n * ad..][..n * ad].iter_mut().zip(&eps) {
-                            *a = (*a + (cfg.target_noise * e).clamp(-c, c)).clamp(-1.0, 1.0);
-                        }
-                    }
-                }
+        let eps = self.eps.sub(0, &[ns, n, ad]);
+        let a_buf = self.act_next.sub(0, &[ns, n, ad]);
+        let logp_next = self.logp_next.sub(0, &[ns, n]);
+        let (a_next, soft) = match rule {
+            Rule::Ddpg => {
+                (self.actor.mlp.forward(be, self.actor.targ.as_ref().unwrap(), &next_in, n, &self.actor.aux), None)
+            }
+            Rule::Td3 => {
+                let mu = self.actor.mlp.forward(be, self.actor.targ.as_ref().unwrap(), &next_in, n, &self.actor.aux);
+                be.randn_streams(&eps, &self.noise_keys, noise_counter(self.updates, Noise::Target));
+                be.smooth_action(&mu, &eps, cfg.target_noise, cfg.target_noise_clip, &a_buf);
+                (a_buf, None)
             }
             Rule::Sac => {
-                let o = host(be, &self.actor.mlp.forward(be, &self.actor.ps, &next_in, n, &self.actor.aux));
-                for s in 0..ns {
-                    if !live(&out, s) {
-                        continue;
-                    }
-                    let eps = self.normals(s, n * ad);
-                    let (a, lp) = self.squash(&o[s * n * 2 * ad..][..n * 2 * ad], &eps, n);
-                    a_next[s * n * ad..][..n * ad].copy_from_slice(&a);
-                    logp_next[s * n..][..n].copy_from_slice(&lp);
-                }
+                let head = self.actor.mlp.forward(be, &self.actor.ps, &next_in, n, &self.actor.aux);
+                be.randn_streams(&eps, &self.noise_keys, noise_counter(self.updates, Noise::Target));
+                be.squash(&sh, &head, &eps, &a_buf, &logp_next);
+                (a_buf, Some(&logp_next))
             }
-        }
-        let a_next_t = self.act_next.sub(0, &[ns, n, ad]);
-        upload(be, &a_next_t, &a_next);
-        let xq_next = self.critic_input(be, &h_q_targ, 1, &a_next_t, t, b);
-        let q_next =
-            host(be, &self.critic.mlp.forward(be, self.critic.targ.as_ref().unwrap(), &xq_next, n, &self.critic.aux));
-        let mut y = vec![0.0; ns * n];
-        for s in 0..ns {
-            let bs = &sb[s];
-            for i in 0..n {
-                let qmin = (0..nq).map(|k| q_next[(s * nq + k) * n + i]).fold(f64::INFINITY, f64::min);
-                let soft = if rule == Rule::Sac { alpha[s] * logp_next[s * n + i] } else { 0.0 };
-                y[s * n + i] = bs.rew[i] + cfg.gamma * (1.0 - bs.done[i]) * (qmin - soft);
-            }
-        }
+        };
+        let xq_next = self.critic_input(be, &h_q_targ, 1, &a_next, t, b);
+        let q_next = self.critic.mlp.forward(be, self.critic.targ.as_ref().unwrap(), &xq_next, n, &self.critic.aux);
+        let y = self.y.sub(0, &[ns, n]);
+        be.td_target(&sh, &q_next, soft, &self.log_alpha, &bt.rew, &bt.done, cfg.gamma, &y);
 
-        // 3. critics
-        let xq = self.critic_input(be, &h_q, 0, &act, t, b);
-        let q = host(be, &self.critic.mlp.forward(be, &self.critic.ps, &xq, n, &self.critic.work));
-        let mut dq = vec![0.0; ns * nq * n];
-        for s in 0..ns {
-            if !live(&out, s) {
-                continue;
-            }
-            let w = &sb[s].w;
-            let mut losses = vec![0.0; nq];
-            for (k, loss) in losses.iter_mut().enumerate() {
-                let md = s * nq + k;
-                for i in 0..n {
-                    let e = q[md * n + i] - y[s * n + i];
-                    *loss += w[i] * e * e;
-                    dq[md * n + i] = 2.0 * w[i] * e;
-                }
-            }
-            if let Some(k) = losses.iter().position(|l| !l.is_finite()) {
-                let msg =
-                    format!("critic {} loss is {} at update {}: training diverged", k + 1, losses[k], self.updates + 1);
-                dq[s * nq * n..][..nq * n].iter_mut().for_each(|d| *d = 0.0);
-                out[s] = SeedUpdate::Diverged(msg);
-                continue;
-            }
-            let qs = &q[s * nq * n..][..nq * n];
-            let mut st =
-                UpdateStats { qf1_values: masked_mean(&qs[..n], w), qf1_loss: losses[0], ..Default::default() };
-            if nq == 2 {
-                st.qf2_values = Some(masked_mean(&qs[n..], w));
-                st.qf2_loss = Some(losses[1]);
-                st.qf_corr = pearson(&qs[..n], &qs[n..], &sb[s].mask);
-            }
-            out[s] = SeedUpdate::Stats(st);
-        }
-        let dq_t = self.dq.sub(0, &[ns * nq, n, 1]);
-        upload(be, &dq_t, &dq);
+        // 3. critics: Σ_k masked-mean (Q_k(h, a) − y)², one step of each critic and its encoder
+        let xq = self.critic_input(be, &h_q, 0, &bt.act, t, b);
+        let q = self.critic.mlp.forward(be, &self.critic.ps, &xq, n, &self.critic.work);
+        let dq = self.dq.sub(0, &[ns * nq, n, 1]);
+        be.critic_loss(&sh, &q, &y, &bt.w, &dq, &self.stats, self.updates + 1);
         self.critic.ps.zero_grads(be);
         let dxq = self.dxq.sub(0, &[ns * nq, n, f + ad]);
         let with_enc = enc_kind != Encoder::None;
-        self.critic.mlp.backward(be, &self.critic.ps, &xq, n, &self.critic.work, &dq_t, with_enc.then_some(&dxq));
+        self.critic.mlp.backward(be, &self.critic.ps, &xq, n, &self.critic.work, &dq, with_enc.then_some(&dxq));
         if with_enc {
-            let enc = if enc_kind == Encoder::PerNetwork {
-                self.critic_enc.as_mut().unwrap()
-            } else {
-                self.shared.as_mut().unwrap()
-            };
-            let m = enc.rnn.modules;
-            let dfeat = enc.dfeat.sub(0, &[m, t + 1, b, f]);
-            // the heads see steps 0..T: the last step's summaries get no gradient
-            let (seq, bf) = ((t + 1) * b * f, b * f);
-            be.copy_blocks(None, &dfeat.sub(t * bf, &[m * seq - t * bf]), &Blocks::rows(m, bf, 0, seq));
-            // rows 0..T of every module: the critic input's summary columns
-            let rows = Blocks {
-                dims: [1, m, n, f],
-                src_strides: [0, n * (f + ad), f + ad],
-                dst_strides: [0, seq, f],
-                value: 0.0,
-            };
-            if m == ns * nq {
-                be.copy_blocks(Some(&dxq), &dfeat, &rows);
-            } else {
-                // shared summarizer: the sum of each seed's critics' gradients (nq = 2), gathered
-                // critic-major [k, seed, row, col] so both halves are contiguous
-                assert_eq!(nq, 2, "a shared summarizer serves twin critics");
-                let both = self.tmp[0].sub(0, &[2 * ns * n * f]);
-                let gather = Blocks {
-                    dims: [ns, 2, n, f],
-                    src_strides: [2 * n * (f + ad), n * (f + ad), f + ad],
-                    dst_strides: [n * f, ns * n * f, f],
-                    value: 0.0,
-                };
-                be.copy_blocks(Some(&dxq), &both, &gather);
-                let sum = self.tmp[1].sub(0, &[ns * n * f]);
-                be.binary(Binary::Add, &both.sub(0, &[ns * n * f]), &both.sub(ns * n * f, &[ns * n * f]), &sum);
-                be.copy_blocks(Some(&sum), &dfeat, &Blocks::rows(ns, n * f, n * f, seq));
-            }
-            enc.ps.zero_grads(be);
-            let x = if enc_kind == Encoder::PerNetwork { &obs_q } else { &obs };
-            enc.rnn.backward(be, &enc.ps, x, t + 1, b, &enc.work, None, &dfeat, None);
-            Self::adam(be, &mut enc.ps, enc_lr, cfg.grad_clip, &self.scratch);
+            self.critic_encoder_step(be, &dxq, if enc_kind == Encoder::PerNetwork { obs_q } else { obs }, t, b, enc_lr);
         }
         Self::adam(be, &mut self.critic.ps, cfg.lr, cfg.grad_clip, &self.scratch);
         self.updates += 1;
 
-        // 4. actor (TD3: every policy_delay updates)
-        let actor_step = train_actor && (rule != Rule::Td3 || self.updates.is_multiple_of(cfg.policy_delay.max(1)));
-        if actor_step {
-            self.actor_step(be, &h_q, &h_pi, &obs, t, b, &sb, &alpha, &mut out);
-        }
-        for (s, o) in out.iter_mut().enumerate() {
-            if let (SeedUpdate::Stats(st), Rule::Sac) = (o, rule) {
-                st.alpha = Some(self.alpha(s));
-            }
+        // 4. actor (TD3: every policy_delay updates), and 5. SAC's temperature
+        let delayed_step = rule != Rule::Td3 || self.updates.is_multiple_of(cfg.policy_delay.max(1));
+        if train_actor && delayed_step {
+            self.actor_step(be, &sh, &h_q, &h_pi, &bt, t, b);
         }
 
         // 6. targets: every update (DDPG, SAC) or with the actor (TD3)
-        if rule != Rule::Td3 || self.updates.is_multiple_of(cfg.policy_delay.max(1)) {
+        if delayed_step {
             let rho = cfg.polyak as f32;
             for head in [&self.actor, &self.critic] {
                 if let Some(tg) = &head.targ {
@@ -735,7 +710,47 @@ impl<B: Backend> Agent<B> {
                 }
             }
         }
-        out
+        be.flush();
+    }
+
+    /// The critics' summarizer(s) from the critic heads' input gradient `dxq`: BPTT and one
+    /// Adam step (a shared summarizer gets the sum of the twin critics' gradients).
+    fn critic_encoder_step(&mut self, be: &B, dxq: &B::Tensor, x: &B::Tensor, t: usize, b: usize, lr: f64) {
+        let (ns, nq, f, ad, n) = (self.seeds, self.cfg.critics(), self.feat_dim(), self.act_dim, t * b);
+        let enc = if self.cfg.encoder == Encoder::PerNetwork {
+            self.critic_enc.as_mut().unwrap()
+        } else {
+            self.shared.as_mut().unwrap()
+        };
+        let m = enc.rnn.modules;
+        let dfeat = enc.dfeat.sub(0, &[m, t + 1, b, f]);
+        // the heads see steps 0..T: the last step's summaries get no gradient
+        let (seq, bf) = ((t + 1) * b * f, b * f);
+        be.copy_blocks(None, &dfeat.sub(t * bf, &[m * seq - t * bf]), &Blocks::rows(m, bf, 0, seq));
+        // rows 0..T of every module: the critic input's summary columns
+        let rows =
+            Blocks { dims: [1, m, n, f], src_strides: [0, n * (f + ad), f + ad], dst_strides: [0, seq, f], value: 0.0 };
+        if m == ns * nq {
+            be.copy_blocks(Some(dxq), &dfeat, &rows);
+        } else {
+            // shared summarizer: the sum of each seed's critics' gradients (nq = 2), gathered
+            // critic-major [k, seed, row, col] so both halves are contiguous
+            assert_eq!(nq, 2, "a shared summarizer serves twin critics");
+            let both = self.tmp[0].sub(0, &[2 * ns * n * f]);
+            let gather = Blocks {
+                dims: [ns, 2, n, f],
+                src_strides: [2 * n * (f + ad), n * (f + ad), f + ad],
+                dst_strides: [n * f, ns * n * f, f],
+                value: 0.0,
+            };
+            be.copy_blocks(Some(dxq), &both, &gather);
+            let sum = self.tmp[1].sub(0, &[ns * n * f]);
+            be.binary(Binary::Add, &both.sub(0, &[ns * n * f]), &both.sub(ns * n * f, &[ns * n * f]), &sum);
+            be.copy_blocks(Some(&sum), &dfeat, &Blocks::rows(ns, n * f, n * f, seq));
+        }
+        enc.ps.zero_grads(be);
+        enc.rnn.backward(be, &enc.ps, x, t + 1, b, &enc.work, None, &dfeat, None);
+        Self::adam(be, &mut enc.ps, lr, self.cfg.grad_clip, &self.scratch);
     }
 
     /// Steps 4 and 5: the actor (and its summarizer) on `masked-mean(α log π − min_k Q_k)` (or
@@ -744,124 +759,51 @@ impl<B: Backend> Agent<B> {
     fn actor_step(
         &mut self,
         be: &B,
+        sh: &LossShape,
         h_q: &B::Tensor,
         h_pi: &B::Tensor,
-        obs: &B::Tensor,
+        bt: &BatchViews<B>,
         t: usize,
         b: usize,
-        sb: &[SeedBatch],
-        alpha: &[f64],
-        out: &mut [SeedUpdate],
     ) {
         let (ns, n, ad, f, nq) = (self.seeds, t * b, self.act_dim, self.feat_dim(), self.cfg.critics());
-        let (rule, enc_kind) = (self.cfg.rule, self.cfg.encoder);
         let cfg = self.cfg.clone();
-        let enc_lr = cfg.encoder_lr.unwrap_or(cfg.lr);
-        let live = |out: &[SeedUpdate], s: usize| matches!(out[s], SeedUpdate::Stats(_));
+        let sac = cfg.rule == Rule::Sac;
         let cur_in = self.seq_rows(be, h_pi, 0, t, b, &self.cur);
-        let out_t = self.actor.mlp.forward(be, &self.actor.ps, &cur_in, n, &self.actor.work);
-        let a_next_t = self.act_next.sub(0, &[ns, n, ad]);
-        // SAC: the head's output, the noise, the squashed actions and their log-probabilities
-        let mut sac: Vec<Squashed> = Vec::new();
-        let a_dev = if rule == Rule::Sac {
-            let o = host(be, &out_t);
-            let mut a_all = vec![0.0; ns * n * ad];
-            for s in 0..ns {
-                let os = o[s * n * 2 * ad..][..n * 2 * ad].to_vec();
-                let eps = if live(out, s) { self.normals(s, n * ad) } else { vec![0.0; n * ad] };
-                let (a, logp) = self.squash(&os, &eps, n);
-                a_all[s * n * ad..][..n * ad].copy_from_slice(&a);
-                sac.push((os, eps, a, logp));
-            }
-            upload(be, &a_next_t, &a_all);
-            a_next_t.clone()
+        let head = self.actor.mlp.forward(be, &self.actor.ps, &cur_in, n, &self.actor.work);
+        // SAC: a fresh sample a ~ π(·|h) and its log-probability; DDPG/TD3: a = μ(h)
+        let (eps, logp) = (self.eps.sub(0, &[ns, n, ad]), self.logp.sub(0, &[ns, n]));
+        let a_pi = if sac {
+            let a = self.act_next.sub(0, &[ns, n, ad]);
+            be.randn_streams(&eps, &self.noise_keys, noise_counter(self.updates - 1, Noise::Actor));
+            be.squash(sh, &head, &eps, &a, &logp);
+            a
         } else {
-            out_t.clone()
+            head.clone()
         };
         // Q of the new actions, through the updated critic heads and the detached summaries
-        let xa = self.critic_input(be, h_q, 0, &a_dev, t, b);
-        let qa = host(be, &self.critic.mlp.forward(be, &self.critic.ps, &xa, n, &self.critic.work));
-        let mut dqa = vec![0.0; ns * nq * n];
-        let mut qpi = vec![0.0; ns * n];
-        for s in 0..ns {
-            if !live(out, s) {
-                continue;
-            }
-            let w = &sb[s].w;
-            for i in 0..n {
-                let (q1, q2) = (qa[s * nq * n + i], if nq == 2 { qa[(s * nq + 1) * n + i] } else { 0.0 });
-                let k = if rule == Rule::Sac && nq == 2 && q2 < q1 { 1 } else { 0 };
-                dqa[(s * nq + k) * n + i] = -w[i];
-                qpi[s * n + i] = qa[(s * nq + k) * n + i];
-            }
-        }
-        let dq_t = self.dq.sub(0, &[ns * nq, n, 1]);
-        upload(be, &dq_t, &dqa);
+        let xa = self.critic_input(be, h_q, 0, &a_pi, t, b);
+        let qa = self.critic.mlp.forward(be, &self.critic.ps, &xa, n, &self.critic.work);
+        let dqa = self.dq.sub(0, &[ns * nq, n, 1]);
+        let logp_term = sac.then_some(&logp);
+        be.actor_loss(sh, &qa, logp_term, &self.log_alpha, &bt.w, sac, &dqa, &self.stats, self.updates);
         // dL/da: the critics' input gradient in the action columns (the critics already
-        // stepped, so their parameter gradients are not needed)
-        let dxa_t = self.dxq.sub(0, &[ns * nq, n, ad]);
-        self.critic.mlp.input_grad(be, &self.critic.ps, n, &self.critic.work, &dq_t, f..f + ad, &dxa_t);
-        let dxa = host(be, &dxa_t);
-        let width = if rule == Rule::Sac { 2 * ad } else { ad };
-        let mut dout = vec![0.0; ns * n * width];
-        for s in 0..ns {
-            if !live(out, s) {
-                continue;
-            }
-            let w = &sb[s].w;
-            let mut da = vec![0.0; n * ad];
-            for k in 0..nq {
-                for (i, d) in da.iter_mut().enumerate() {
-                    *d += dxa[(s * nq + k) * n * ad + i];
-                }
-            }
-            let mut actor_loss: f64 = -(0..n).map(|i| w[i] * qpi[s * n + i]).sum::<f64>();
-            let g = &mut dout[s * n * width..][..n * width];
-            match sac.get(s) {
-                None => g.copy_from_slice(&da),
-                Some((o, eps, a, logp)) => {
-                    let al = alpha[s];
-                    actor_loss += al * (0..n).map(|i| w[i] * logp[i]).sum::<f64>();
-                    // through a = tanh(u), u = μ + σ ε and log π(a) (see `squash`):
-                    // ∂logπ/∂u = 2a, ∂logπ/∂logσ (at fixed u) = −1, ∂u/∂logσ = σ ε
-                    for i in 0..n {
-                        for dd in 0..ad {
-                            let ai = a[i * ad + dd];
-                            let raw_ls = o[i * 2 * ad + ad + dd];
-                            let ls = raw_ls.clamp(LOG_STD_MIN, LOG_STD_MAX);
-                            let du = da[i * ad + dd] * (1.0 - ai * ai) + al * w[i] * 2.0 * ai;
-                            g[i * 2 * ad + dd] = du;
-                            let inside = (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw_ls);
-                            g[i * 2 * ad + ad + dd] =
-                                if inside { du * ls.exp() * eps[i * ad + dd] - al * w[i] } else { 0.0 };
-                        }
-                    }
-                }
-            }
-            if !actor_loss.is_finite() {
-                g.iter_mut().for_each(|x| *x = 0.0);
-                out[s] = SeedUpdate::Diverged(format!(
-                    "actor loss is {actor_loss} at update {}: training diverged",
-                    self.updates
-                ));
-                continue;
-            }
-            if let SeedUpdate::Stats(st) = &mut out[s] {
-                st.actor_loss = Some(actor_loss);
-            }
-        }
-        let dout_t = self.dout.sub(0, &[ns, n, width]);
-        upload(be, &dout_t, &dout);
+        // stepped, so their parameter gradients are not needed), then through the sample
+        let dxa = self.dxq.sub(0, &[ns * nq, n, ad]);
+        self.critic.mlp.input_grad(be, &self.critic.ps, n, &self.critic.work, &dqa, f..f + ad, &dxa);
+        let dout = self.dout.sub(0, &[ns, n, if sac { 2 * ad } else { ad }]);
+        let through = sac.then(|| SacGrad { head: &head, eps: &eps, a: &a_pi, log_alpha: &self.log_alpha, w: &bt.w });
+        be.actor_grad(sh, &dxa, through, &dout);
         self.actor.ps.zero_grads(be);
         let dfeat = self.dfeat_head.sub(0, &[ns, n, f]);
-        let actor_has_enc = enc_kind == Encoder::PerNetwork;
+        let actor_has_enc = cfg.encoder == Encoder::PerNetwork;
         self.actor.mlp.backward(
             be,
             &self.actor.ps,
             &cur_in,
             n,
             &self.actor.work,
-            &dout_t,
+            &dout,
             actor_has_enc.then_some(&dfeat),
         );
         if let Some(enc) = self.actor_enc.as_mut() {
@@ -870,36 +812,53 @@ impl<B: Backend> Agent<B> {
             be.copy_blocks(Some(&dfeat), &full, &Blocks::rows(ns, n * f, n * f, seq));
             be.copy_blocks(None, &full.sub(n * f, &[ns * seq - n * f]), &Blocks::rows(ns, b * f, 0, seq));
             enc.ps.zero_grads(be);
-            enc.rnn.backward(be, &enc.ps, obs, t + 1, b, &enc.work, None, &full, None);
-            Self::adam(be, &mut enc.ps, enc_lr, cfg.grad_clip, &self.scratch);
+            enc.rnn.backward(be, &enc.ps, &bt.obs, t + 1, b, &enc.work, None, &full, None);
+            Self::adam(be, &mut enc.ps, cfg.encoder_lr.unwrap_or(cfg.lr), cfg.grad_clip, &self.scratch);
         }
         Self::adam(be, &mut self.actor.ps, cfg.lr, cfg.grad_clip, &self.scratch);
 
         // 5. temperature
-        for (s, (_, _, _, logp)) in sac.iter().enumerate() {
-            let SeedUpdate::Stats(st) = &mut out[s] else { continue };
-            let w = &sb[s].w;
-            let target_entropy = -(ad as f64);
-            let grad = if cfg.masked_alpha_loss {
-                (0..n).map(|i| w[i] * (-logp[i] - target_entropy)).sum::<f64>()
-            } else {
-                // the reference averages over every cell of the padded batch; this seed's own
-                // padding (its longest episode), not the other seeds'
-                let valid = sb[s].mask.iter().rposition(|&m| m > 0.0).map(|i| i / b + 1).unwrap_or(0) * b;
-                logp[..valid].iter().map(|&l| -l - target_entropy).sum::<f64>() / valid.max(1) as f64
-            };
-            st.alpha_loss = Some(self.log_alpha[s] * grad);
-            st.entropy = Some(-masked_mean(logp, w));
-            if cfg.autotune_alpha {
-                let (m, v, k) = &mut self.alpha_adam[s];
-                *k += 1;
-                *m = 0.9 * *m + 0.1 * grad;
-                *v = 0.999 * *v + 0.001 * grad * grad;
-                let mh = *m / (1.0 - 0.9f64.powi(*k as i32));
-                let vh = *v / (1.0 - 0.999f64.powi(*k as i32));
-                self.log_alpha[s] -= cfg.lr * mh / (vh.sqrt() + 1e-8);
-            }
+        if sac {
+            let step = AlphaStep { lr: cfg.lr, target_entropy: -(ad as f64), autotune: cfg.autotune_alpha };
+            be.alpha_step(sh, &logp, &bt.w_alpha, &self.log_alpha, &self.alpha_opt, &self.stats, step);
         }
+    }
+
+    /// Per seed, what its updates since the last call left: the means of their statistics
+    /// (non-finite values skipped), the first divergence, or `Skipped` when it had no update.
+    /// One read; the sums start again from zero (a divergence stays recorded).
+    pub fn take_stats(&self, be: &B) -> Vec<SeedUpdate> {
+        let (ns, w) = (self.seeds, stat::WIDTH);
+        let all = host(be, &self.stats);
+        be.copy_blocks(None, &self.stats, &Blocks::rows(ns, 2 * stat::COUNT, 0, w));
+        (0..ns)
+            .map(|s| {
+                let row = &all[s * w..][..w];
+                if let Some(msg) = divergence(row) {
+                    return SeedUpdate::Diverged(msg);
+                }
+                let mean = |j: usize| (row[2 * j + 1] > 0.0).then(|| row[2 * j] / row[2 * j + 1]);
+                // every update with a batch counts a finite critic loss (or flags a divergence)
+                let Some(qf1_loss) = mean(stat::LOSS1) else { return SeedUpdate::Skipped };
+                SeedUpdate::Stats(UpdateStats {
+                    qf1_values: mean(stat::Q1).unwrap_or(f64::NAN),
+                    qf2_values: mean(stat::Q2),
+                    qf1_loss,
+                    qf2_loss: mean(stat::LOSS2),
+                    qf_corr: mean(stat::CORR),
+                    actor_loss: mean(stat::ACTOR),
+                    alpha: mean(stat::ALPHA),
+                    alpha_loss: mean(stat::ALPHA_LOSS),
+                    entropy: mean(stat::ENTROPY),
+                })
+            })
+            .collect()
+    }
+
+    /// Per seed, the first non-finite loss recorded so far (one read; the statistics stay).
+    pub fn divergences(&self, be: &B) -> Vec<Option<String>> {
+        let all = host(be, &self.stats);
+        all.chunks(stat::WIDTH).map(divergence).collect()
     }
 
     /// A frozen copy of seed 0's acting networks (one-seed agents).
@@ -1015,7 +974,9 @@ impl<B: Backend> Agent<B> {
             Rule::Sac if deterministic => out[..ad].iter().map(|m| m.tanh()).collect(),
             Rule::Sac => {
                 let eps = self.normals(s, ad);
-                self.squash(&out, &eps, 1).0
+                let mut a = vec![0.0; ad];
+                losses::squash_row(&out, &eps, &mut a);
+                a
             }
             _ if deterministic => out,
             _ => {
@@ -1084,12 +1045,10 @@ impl<B: Backend> Agent<B> {
                 }
             }
         }
-        for (s, slot) in bad.iter_mut().enumerate() {
-            if slot.is_none() && !self.log_alpha[s].is_finite() {
-                *slot = Some(format!(
-                    "log alpha is {} after update {}: training diverged",
-                    self.log_alpha[s], self.updates
-                ));
+        let log_alpha = host(be, &self.log_alpha);
+        for (slot, la) in bad.iter_mut().zip(log_alpha) {
+            if slot.is_none() && !la.is_finite() {
+                *slot = Some(format!("log alpha is {la} after update {}: training diverged", self.updates));
             }
         }
         bad
@@ -1103,12 +1062,16 @@ impl<B: Backend> Agent<B> {
         }
     }
 
-    /// Everything of seed `s` but the networks' tensors, for checkpoints.
-    fn scalars(&self, s: usize) -> serde_json::Value {
-        let (m, v, k) = self.alpha_adam[s];
+    /// Everything of seed `s` but the networks' tensors, for checkpoints: log α and its Adam
+    /// state, the statistics of the open evaluation window (so a resumed window averages
+    /// exactly what an uninterrupted one does), the update count and the acting RNG.
+    fn scalars(&self, be: &B, s: usize) -> serde_json::Value {
+        let opt = host(be, &self.alpha_opt.sub(3 * s, &[3]));
+        let stats = host(be, &self.stats.sub(s * stat::WIDTH, &[stat::WIDTH]));
         serde_json::json!({
-            "log_alpha": self.log_alpha[s],
-            "alpha_adam": [m, v, k],
+            "log_alpha": self.log_alpha(be, s),
+            "alpha_adam": [opt[0], opt[1], opt[2] as u64],
+            "stats": stats,
             "updates": self.updates,
             "rng": self.rng[s].position(),
         })
@@ -1135,7 +1098,8 @@ impl<B: Backend> Agent<B> {
             e.ps.save_module(be, s, "", &dir.join("summarizer.safetensors"))?;
         }
         let json = dir.join("agent.json");
-        std::fs::write(&json, self.scalars(s).to_string()).with_context(|| format!("writing {}", json.display()))?;
+        std::fs::write(&json, self.scalars(be, s).to_string())
+            .with_context(|| format!("writing {}", json.display()))?;
         Ok(())
     }
 
@@ -1156,10 +1120,18 @@ impl<B: Backend> Agent<B> {
         let text = std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
         let bad = || anyhow::anyhow!("{}: malformed agent.json", dir.display());
         let v: serde_json::Value = serde_json::from_str(&text).map_err(|_| bad())?;
-        self.log_alpha[s] = v["log_alpha"].as_f64().ok_or_else(bad)?;
+        upload(be, &self.log_alpha.sub(s, &[1]), &[v["log_alpha"].as_f64().ok_or_else(bad)?]);
         let a = &v["alpha_adam"];
-        self.alpha_adam[s] =
-            (a[0].as_f64().ok_or_else(bad)?, a[1].as_f64().ok_or_else(bad)?, a[2].as_u64().ok_or_else(bad)? as u32);
+        let opt =
+            [a[0].as_f64().ok_or_else(bad)?, a[1].as_f64().ok_or_else(bad)?, a[2].as_u64().ok_or_else(bad)? as f64];
+        upload(be, &self.alpha_opt.sub(3 * s, &[3]), &opt);
+        // checkpoints before the statistics moved to the device have none: an empty window
+        let stats: Vec<f64> = match v["stats"].as_array() {
+            Some(x) if x.len() == stat::WIDTH => x.iter().map(|e| e.as_f64().unwrap_or(f64::NAN)).collect(),
+            Some(_) => return Err(bad()),
+            None => vec![0.0; stat::WIDTH],
+        };
+        upload(be, &self.stats.sub(s * stat::WIDTH, &[stat::WIDTH]), &stats);
         self.updates = v["updates"].as_u64().ok_or_else(bad)?;
         let r = &v["rng"];
         self.rng[s] = HostRng::restore(
@@ -1216,26 +1188,4 @@ impl<B: Backend> Agent<B> {
         }
         v
     }
-}
-
-fn masked_mean(x: &[f64], w: &[f64]) -> f64 {
-    x.iter().zip(w).map(|(a, b)| a * b).sum()
-}
-
-/// Pearson correlation over valid cells; None when either side has no variance.
-fn pearson(a: &[f64], b: &[f64], mask: &[f32]) -> Option<f64> {
-    let idx: Vec<usize> = (0..a.len()).filter(|&i| mask[i] > 0.0).collect();
-    let n = idx.len() as f64;
-    if n < 2.0 {
-        return None;
-    }
-    let ma = idx.iter().map(|&i| a[i]).sum::<f64>() / n;
-    let mb = idx.iter().map(|&i| b[i]).sum::<f64>() / n;
-    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
-    for &i in &idx {
-        sab += (a[i] - ma) * (b[i] - mb);
-        saa += (a[i] - ma).powi(2);
-        sbb += (b[i] - mb).powi(2);
-    }
-    (saa > 0.0 && sbb > 0.0).then(|| sab / (saa * sbb).sqrt())
 }

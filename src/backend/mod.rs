@@ -17,11 +17,13 @@
 pub mod cpu;
 pub mod device;
 pub mod gpu;
+pub mod losses;
 pub mod philox;
 pub mod scalar;
 pub mod view;
 
 pub use device::{DeviceChoice, DeviceKind};
+pub use losses::{AlphaStep, LossShape, SacGrad};
 pub use scalar::Scalar;
 
 /// Activation fused into the epilogue of a GEMM (applied after the bias).
@@ -395,6 +397,97 @@ pub trait Backend {
     /// `out` is normal number `counter + i` of stream `key` (see [`philox`]). The same key and
     /// counter give the same numbers on every backend (to float rounding of `ln`/`cos`/`sin`).
     fn randn(&self, out: &Self::Tensor, key: u64, counter: u64);
+
+    /// Standard normals of one stream per seed: `out` is `[S, L]` and row `s` holds normal
+    /// numbers `counter .. counter + L` of stream `keys[s]` (`keys` is `[S, 4]`, each key as
+    /// four 16-bit words: [`losses::key_words`]). The same stream as [`Backend::randn`].
+    fn randn_streams(&self, out: &Self::Tensor, keys: &Self::Tensor, counter: u64);
+
+    // The loss algebra of an update (see [`losses`] for shapes and the statistics layout).
+
+    /// The TD target `y = rew + γ(1 − done)·(min_k q_next[k] − α·logp)`, the minimum over the
+    /// seed's critics (NaN wins), `α = exp(log_alpha[s])`; `logp` is SAC's log π of the next
+    /// action (None: no entropy term).
+    #[allow(clippy::too_many_arguments)]
+    fn td_target(
+        &self,
+        sh: &LossShape,
+        q_next: &Self::Tensor,
+        logp: Option<&Self::Tensor>,
+        log_alpha: &Self::Tensor,
+        rew: &Self::Tensor,
+        done: &Self::Tensor,
+        gamma: f64,
+        y: &Self::Tensor,
+    );
+
+    /// SAC's reparameterised sample from `head` (mean, log σ): `a = tanh(μ + σ ε)` with
+    /// `σ = exp(clamp(log σ))`, and `logp = Σ_d log N(u; μ, σ) − log(1 − tanh²u)` per row.
+    fn squash(&self, sh: &LossShape, head: &Self::Tensor, eps: &Self::Tensor, a: &Self::Tensor, logp: &Self::Tensor);
+
+    /// TD3's smoothed target action `out = clamp(μ + clamp(noise·ε, −clip, clip), −1, 1)`
+    /// (elementwise; NaN passes).
+    fn smooth_action(&self, mu: &Self::Tensor, eps: &Self::Tensor, noise: f64, clip: f64, out: &Self::Tensor);
+
+    /// The critics' masked squared error: `dq = 2w(q − y)` for every critic; adds each seed's
+    /// Q means, losses and the Pearson r of Q1, Q2 to `stats`, and records the first
+    /// non-finite loss with `update`.
+    #[allow(clippy::too_many_arguments)]
+    fn critic_loss(
+        &self,
+        sh: &LossShape,
+        q: &Self::Tensor,
+        y: &Self::Tensor,
+        w: &Self::Tensor,
+        dq: &Self::Tensor,
+        stats: &Self::Tensor,
+        update: u64,
+    );
+
+    /// The actor loss `Σ w (α·logp − Q_k(a))`, with `k` the smaller of twin critics
+    /// (`twin_min`, SAC) or critic 1 (DDPG, TD3), and without the entropy term when `logp` is
+    /// None; `dqa = ∂L/∂Q` (−w at the chosen critic, 0 at the other). Adds the loss and the
+    /// entropy `−Σ w logp` to `stats`; records a non-finite loss with `update`.
+    #[allow(clippy::too_many_arguments)]
+    fn actor_loss(
+        &self,
+        sh: &LossShape,
+        qa: &Self::Tensor,
+        logp: Option<&Self::Tensor>,
+        log_alpha: &Self::Tensor,
+        w: &Self::Tensor,
+        twin_min: bool,
+        dqa: &Self::Tensor,
+        stats: &Self::Tensor,
+        update: u64,
+    );
+
+    /// The gradient of the actor loss with respect to the actor's output, from the critics'
+    /// action-input gradients `dxa` (`[S·K, n, A]`, summed over the seed's critics): the actions
+    /// themselves (DDPG, TD3: `dout` `[S, n, A]`), or through SAC's sample and its
+    /// log-probability into (μ, log σ) (`dout` `[S, n, 2A]`; no gradient where log σ is clamped).
+    fn actor_grad(
+        &self,
+        sh: &LossShape,
+        dxa: &Self::Tensor,
+        sac: Option<SacGrad<'_, Self::Tensor>>,
+        dout: &Self::Tensor,
+    );
+
+    /// SAC's temperature: `g = Σ w_alpha (−logp − H̄)`, the loss `log α · g` (before the step)
+    /// into `stats`, one Adam step of `log_alpha` on `g` (`alpha_opt` holds m, v, step count),
+    /// and `α` after the step into `stats`. Seeds whose `w_alpha` sums to 0 are left alone.
+    #[allow(clippy::too_many_arguments)]
+    fn alpha_step(
+        &self,
+        sh: &LossShape,
+        logp: &Self::Tensor,
+        w_alpha: &Self::Tensor,
+        log_alpha: &Self::Tensor,
+        alpha_opt: &Self::Tensor,
+        stats: &Self::Tensor,
+        step: AlphaStep,
+    );
 
     /// Step `t` of a recurrent layer, fused: `a = xp[t] + hs[t]·W_hhᵀ + b_hh`, the cell's gate
     /// nonlinearities and state update, writing `hs[t+1]` (and `cs[t+1]`, `cache[t]`).

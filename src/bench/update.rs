@@ -43,9 +43,18 @@ pub struct Row {
     pub ms: f64,
     /// One seed's ms per update, measured in the same run (for the batching ratio).
     pub single_ms: Option<f64>,
-    /// wgpu: dispatches and submissions per update.
-    pub dispatches: Option<f64>,
-    pub submits: Option<f64>,
+    /// wgpu: dispatches, submissions, readbacks and KiB up / down per update.
+    pub counts: Option<Counts>,
+}
+
+/// What one update costs a wgpu device besides arithmetic (per update, averaged over a cycle).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Counts {
+    pub dispatches: f64,
+    pub submits: f64,
+    pub reads: f64,
+    pub kib_up: f64,
+    pub kib_down: f64,
 }
 
 /// Network sizes of the benchmark.
@@ -102,14 +111,19 @@ fn setup<B: Backend>(be: &B, algo: &str, t: usize, size: Size, seeds: usize) -> 
     Ok((agent, bts, cycle))
 }
 
-/// One cycle of updates; a divergence is an error.
-fn cycle_updates<B: Backend>(be: &B, agent: &mut Agent<B>, bts: &[Batch], cycle: u64) -> Result<()> {
+/// One cycle of updates (nothing is read back: see [`check_finite`]).
+fn cycle_updates<B: Backend>(be: &B, agent: &mut Agent<B>, bts: &[Batch], cycle: u64) {
     let refs: Vec<Option<&Batch>> = bts.iter().map(Some).collect();
     for _ in 0..cycle {
-        for r in agent.update_seeds(be, &refs, true) {
-            if let crate::algo::agent::SeedUpdate::Diverged(m) = r {
-                anyhow::bail!(m);
-            }
+        agent.update_seeds(be, &refs, true);
+    }
+}
+
+/// A divergence during the timed updates is an error (one read of the statistics).
+fn check_finite<B: Backend>(be: &B, agent: &Agent<B>) -> Result<()> {
+    for r in agent.take_stats(be) {
+        if let crate::algo::agent::SeedUpdate::Diverged(m) = r {
+            anyhow::bail!(m);
         }
     }
     Ok(())
@@ -127,33 +141,29 @@ fn time_update<B: Backend>(
     samples: usize,
 ) -> Result<f64> {
     let (mut agent, bts, cycle) = setup(be, algo, t, size, seeds)?;
-    let mut err = None;
-    let ms = median_time(
-        || {
-            if let Err(e) = cycle_updates(be, &mut agent, &bts, cycle) {
-                err = Some(e);
-            }
-        },
-        sync,
-        samples,
-        1.0,
-    );
-    match err {
-        Some(e) => Err(e),
-        None => Ok(ms * 1e3 / cycle as f64),
-    }
+    let ms = median_time(|| cycle_updates(be, &mut agent, &bts, cycle), sync, samples, 1.0);
+    check_finite(be, &agent)?;
+    Ok(ms * 1e3 / cycle as f64)
 }
 
-/// Dispatches and submissions per update on wgpu (one cycle after a warm-up cycle).
-fn count_update(g: &GpuBackend, algo: &str, t: usize, size: Size, seeds: usize) -> Result<(f64, f64)> {
+/// What an update costs on wgpu besides arithmetic (one cycle after a warm-up cycle).
+pub fn count_update(g: &GpuBackend, algo: &str, t: usize, size: Size, seeds: usize) -> Result<Counts> {
     let (mut agent, bts, cycle) = setup(g, algo, t, size, seeds)?;
-    cycle_updates(g, &mut agent, &bts, cycle)?;
+    cycle_updates(g, &mut agent, &bts, cycle);
     g.sync();
-    let (d0, s0) = (g.dispatch_count(), g.submit_count());
-    cycle_updates(g, &mut agent, &bts, cycle)?;
+    let (d0, s0, x0) = (g.dispatch_count(), g.submit_count(), g.transfers());
+    cycle_updates(g, &mut agent, &bts, cycle);
     g.sync();
+    let (d1, s1, x1) = (g.dispatch_count(), g.submit_count(), g.transfers());
+    check_finite(g, &agent)?;
     let n = cycle as f64;
-    Ok(((g.dispatch_count() - d0) as f64 / n, (g.submit_count() - s0) as f64 / n))
+    Ok(Counts {
+        dispatches: (d1 - d0) as f64 / n,
+        submits: (s1 - s0) as f64 / n,
+        reads: (x1.reads - x0.reads) as f64 / n,
+        kib_up: (x1.bytes_up - x0.bytes_up) as f64 / 1024.0 / n,
+        kib_down: (x1.bytes_down - x0.bytes_down) as f64 / 1024.0 / n,
+    })
 }
 
 pub struct Report {
@@ -223,8 +233,7 @@ pub fn run(
                     seeds: 1,
                     ms: single,
                     single_ms: None,
-                    dispatches: None,
-                    submits: None,
+                    counts: None,
                 });
                 if seeds > 1 {
                     let ms = super::torch::with_threads(th, || {
@@ -239,8 +248,7 @@ pub fn run(
                         seeds,
                         ms,
                         single_ms: Some(single),
-                        dispatches: None,
-                        submits: None,
+                        counts: None,
                     });
                 }
             }
@@ -250,7 +258,7 @@ pub fn run(
             let mut single = None;
             for n in if seeds > 1 { vec![1, seeds] } else { vec![1] } {
                 let ms = time_update(g, &|| g.sync(), &algo, t, size, n, samples)?;
-                let (d, s) = count_update(g, &algo, t, size, n)?;
+                let counts = count_update(g, &algo, t, size, n)?;
                 rows.push(Row {
                     algo: algo.clone(),
                     t,
@@ -260,8 +268,7 @@ pub fn run(
                     seeds: n,
                     ms,
                     single_ms: single,
-                    dispatches: Some(d),
-                    submits: Some(s),
+                    counts: Some(counts),
                 });
                 single = Some(ms);
             }
@@ -288,7 +295,7 @@ pub fn table(rep: &Report, size: Size) -> String {
     let measured = rep.torch.is_some();
     let tcol = if measured { "PyTorch ms" } else { "PyTorch ms, recorded elsewhere" };
     s += &format!(
-        "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10} | {:>8} | {:>18} | {:>10} | {:>7} | {:>w$} | {:>12} |\n",
+        "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10} | {:>8} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
         "algo",
         "T",
         "backend",
@@ -299,12 +306,14 @@ pub fn table(rep: &Report, size: Size) -> String {
         "vs seeds one by one",
         "dispatches",
         "submits",
+        "readbacks",
+        "KiB up / down",
         tcol,
         "rocp / torch",
         w = tcol.len()
     );
     s += &format!(
-        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
+        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
         "-".repeat(12),
         "-".repeat(6),
         "-".repeat(28),
@@ -315,6 +324,8 @@ pub fn table(rep: &Report, size: Size) -> String {
         "-".repeat(20),
         "-".repeat(12),
         "-".repeat(9),
+        "-".repeat(11),
+        "-".repeat(17),
         "-".repeat(tcol.len() + 2),
         "-".repeat(14)
     );
@@ -329,7 +340,7 @@ pub fn table(rep: &Report, size: Size) -> String {
             None => ("-".into(), "-".into()),
         };
         s += &format!(
-            "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10.1} | {:>8.1} | {:>18} | {:>10} | {:>7} | {:>w$} | {:>12} |\n",
+            "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10.1} | {:>8.1} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
             r.algo,
             t,
             r.backend,
@@ -338,8 +349,10 @@ pub fn table(rep: &Report, size: Size) -> String {
             r.ms,
             r.ms / r.seeds as f64,
             r.single_ms.map(|one| format!("{:.2}x", r.ms / (one * r.seeds as f64))).unwrap_or("-".into()),
-            opt(r.dispatches, 0),
-            opt(r.submits, 1),
+            opt(r.counts.map(|c| c.dispatches), 0),
+            opt(r.counts.map(|c| c.submits), 1),
+            opt(r.counts.map(|c| c.reads), 1),
+            r.counts.map(|c| format!("{:.1} / {:.1}", c.kib_up, c.kib_down)).unwrap_or("-".into()),
             pt,
             ratio,
             w = tcol.len()

@@ -95,11 +95,6 @@ fn log_record(m: &mut MetricsWriter, r: &Record) -> Result<()> {
 }
 
 /// Mean of the `Some` values of a field over a window's updates.
-fn mean_of(stats: &[UpdateStats], f: impl Fn(&UpdateStats) -> Option<f64>) -> Option<f64> {
-    let v: Vec<f64> = stats.iter().filter_map(&f).filter(|x| x.is_finite()).collect();
-    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-}
-
 enum Replay {
     Episodes(EpisodeBuffer),
     Transitions(TransitionBuffer),
@@ -201,7 +196,9 @@ struct LoopState {
     /// The open statistics window.
     win_rets: Vec<f64>,
     win_lens: Vec<f64>,
-    win_stats: Vec<UpdateStats>,
+    /// Updates in the open window (their statistics accumulate on the device: `Agent::take_stats`).
+    #[serde(default)]
+    win_updates: u64,
     win_steps: u64,
     win_update_s: f64,
     /// The open episode: its return so far and the actions taken (empty at a boundary).
@@ -451,7 +448,14 @@ impl<B: Backend> SeedRun<B> {
 
     /// Deterministic evaluation and one line of statistics: the /eval, /update and /perf
     /// messages of the window that ends here.
-    fn evaluate_and_log(&mut self, be: &B, agent: &mut Agent<B>, s: usize, wall_s: f64) -> Result<Record> {
+    fn evaluate_and_log(
+        &mut self,
+        be: &B,
+        agent: &mut Agent<B>,
+        s: usize,
+        stats: Option<UpdateStats>,
+        wall_s: f64,
+    ) -> Result<Record> {
         let cfg = &self.cfg;
         let (mean, min, max, len, succ) = evaluate(
             be,
@@ -465,8 +469,9 @@ impl<B: Backend> SeedRun<B> {
         )?;
         self.ls.evals += 1;
         let win = self.win_start.elapsed().as_secs_f64().max(1e-9);
-        let (stats, ls) = (&self.ls.win_stats, &self.ls);
-        let nu = stats.len();
+        let ls = &self.ls;
+        let nu = ls.win_updates as usize;
+        let st = stats.as_ref();
         let avg = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
         let rec = Record {
             step: ls.step,
@@ -479,15 +484,15 @@ impl<B: Backend> SeedRun<B> {
             eval_length: len,
             success_rate: succ,
             updates: agent.updates,
-            qf1_values: mean_of(stats, |s| Some(s.qf1_values)),
-            qf2_values: mean_of(stats, |s| s.qf2_values),
-            qf_corr: mean_of(stats, |s| s.qf_corr),
-            qf1_loss: mean_of(stats, |s| Some(s.qf1_loss)),
-            qf2_loss: mean_of(stats, |s| s.qf2_loss),
-            actor_loss: mean_of(stats, |s| s.actor_loss),
-            alpha: mean_of(stats, |s| s.alpha),
-            alpha_loss: mean_of(stats, |s| s.alpha_loss),
-            entropy: mean_of(stats, |s| s.entropy),
+            qf1_values: st.map(|s| s.qf1_values),
+            qf2_values: st.and_then(|s| s.qf2_values),
+            qf_corr: st.and_then(|s| s.qf_corr),
+            qf1_loss: st.map(|s| s.qf1_loss),
+            qf2_loss: st.and_then(|s| s.qf2_loss),
+            actor_loss: st.and_then(|s| s.actor_loss),
+            alpha: st.and_then(|s| s.alpha),
+            alpha_loss: st.and_then(|s| s.alpha_loss),
+            entropy: st.and_then(|s| s.entropy),
             env_steps_per_s: ls.win_steps as f64 / win,
             updates_per_s: nu as f64 / win,
             ms_per_update: (nu > 0).then(|| 1e3 * ls.win_update_s / nu as f64),
@@ -500,7 +505,7 @@ impl<B: Backend> SeedRun<B> {
         let ls = &mut self.ls;
         ls.win_rets.clear();
         ls.win_lens.clear();
-        ls.win_stats.clear();
+        ls.win_updates = 0;
         ls.win_update_s = 0.0;
         ls.win_steps = 0;
         self.win_start = Instant::now();
@@ -713,17 +718,11 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
             let batches: Vec<Option<Batch>> =
                 runs.iter_mut().map(|r| if r.running() { r.sample() } else { None }).collect();
             let t0 = Instant::now();
-            let results = agent.update_seeds(be, &batches.iter().map(Option::as_ref).collect::<Vec<_>>(), true);
+            agent.update_seeds(be, &batches.iter().map(Option::as_ref).collect::<Vec<_>>(), true);
             let dt = t0.elapsed().as_secs_f64();
-            for (r, res) in runs.iter_mut().zip(results) {
-                match res {
-                    SeedUpdate::Stats(st) => {
-                        r.ls.win_stats.push(st);
-                        r.ls.win_update_s += dt;
-                    }
-                    SeedUpdate::Diverged(msg) => r.diverge(msg),
-                    SeedUpdate::Skipped => {}
-                }
+            for (r, _) in runs.iter_mut().zip(&batches).filter(|(_, b)| b.is_some()) {
+                r.ls.win_updates += 1;
+                r.ls.win_update_s += dt;
             }
         }
         if let Some((seed, at)) = fault.filter(|&(_, at)| at == step) {
@@ -746,15 +745,25 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
         bar.inc(1);
         // evaluate
         if step.is_multiple_of(cfg.eval_every) || step == cfg.steps {
+            // the window's statistics and divergence flags: the one read of the window
+            let window = agent.take_stats(be);
             let bad = agent.parameter_check_seeds(be);
             let wall = start.elapsed().as_secs_f64();
             let several = runs.len() > 1;
-            for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
+            for ((s, r), win) in runs.iter_mut().enumerate().zip(window).filter(|((_, r), _)| r.running()) {
+                let stats = match win {
+                    SeedUpdate::Diverged(msg) => {
+                        r.diverge(msg);
+                        continue;
+                    }
+                    SeedUpdate::Stats(st) => Some(st),
+                    SeedUpdate::Skipped => None,
+                };
                 if let Some(msg) = &bad[s] {
                     r.diverge(msg.clone());
                     continue;
                 }
-                let rec = r.evaluate_and_log(be, agent, s, wall)?;
+                let rec = r.evaluate_and_log(be, agent, s, stats, wall)?;
                 if progress {
                     bar.println(format_record(&rec, several.then_some(r.cfg.seed)));
                 }
@@ -765,6 +774,12 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
         let stop = stop_requested();
         if step.is_multiple_of(every) || step == cfg.steps || stop {
             let wall = start.elapsed().as_secs_f64();
+            // a seed that diverged since the last evaluation keeps its previous checkpoint
+            for (r, bad) in runs.iter_mut().zip(agent.divergences(be)) {
+                if let (Some(msg), true) = (bad, r.running()) {
+                    r.diverge(msg);
+                }
+            }
             for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
                 r.checkpoint(be, agent, s, wall)?;
             }

@@ -6,6 +6,7 @@
 //! threading; chosen over `matrixmultiply` by measurement, see BENCHMARKS.md). Recurrent
 //! unrolls cut each step into tasks for rayon's threads (`rnn.rs`).
 
+mod losses;
 mod rnn;
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -15,8 +16,8 @@ use rayon::prelude::*;
 
 use super::view::{Storage, View};
 use super::{
-    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, Backend, Binary, Blocks, Gemm, GemmGeometry,
-    RnnBackward, RnnForward, RnnShape, Scalar, TensorView, Unary,
+    copy_cols_geometry, philox, sum_rows_geometry, Act, AdamStep, AlphaStep, Backend, Binary, Blocks, Gemm,
+    GemmGeometry, LossShape, RnnBackward, RnnForward, RnnShape, SacGrad, Scalar, TensorView, Unary,
 };
 
 /// Host memory shared by views.
@@ -574,27 +575,85 @@ impl<T: Scalar> Backend for CpuBackend<T> {
 
     fn randn(&self, out: &CpuTensor<T>, key: u64, counter: u64) {
         let r = out.range();
-        let mut d = out.w();
-        let o = &mut d[r];
-        let mut i = 0usize;
-        while i < o.len() {
-            let idx = counter + i as u64;
-            let (block, lane) = (idx / 4, (idx % 4) as usize);
-            // f32 backends use the f32 formula so they match the GPU bit for bit in the words
-            // and to rounding in the transcendental functions.
-            let vals: [f64; 4] = if std::mem::size_of::<T>() == 4 {
-                philox::normal_block_f32(key, block).map(|v| v as f64)
-            } else {
-                philox::normal_block_f64(key, block)
-            };
-            for &v in &vals[lane..] {
-                if i >= o.len() {
-                    break;
-                }
-                o[i] = T::from_f64(v);
-                i += 1;
-            }
-        }
+        randn_into::<T>(&mut out.w()[r], key, counter);
+    }
+
+    fn randn_streams(&self, out: &CpuTensor<T>, keys: &CpuTensor<T>, counter: u64) {
+        no_alias("randn_streams", out, &[keys]);
+        losses::randn_streams(out, keys, counter);
+    }
+
+    fn td_target(
+        &self,
+        sh: &LossShape,
+        q_next: &CpuTensor<T>,
+        logp: Option<&CpuTensor<T>>,
+        log_alpha: &CpuTensor<T>,
+        rew: &CpuTensor<T>,
+        done: &CpuTensor<T>,
+        gamma: f64,
+        y: &CpuTensor<T>,
+    ) {
+        losses::td_target(sh, q_next, logp, log_alpha, rew, done, gamma, y);
+    }
+
+    fn squash(&self, sh: &LossShape, head: &CpuTensor<T>, eps: &CpuTensor<T>, a: &CpuTensor<T>, logp: &CpuTensor<T>) {
+        losses::squash(sh, head, eps, a, logp);
+    }
+
+    fn smooth_action(&self, mu: &CpuTensor<T>, eps: &CpuTensor<T>, noise: f64, clip: f64, out: &CpuTensor<T>) {
+        losses::smooth_action(mu, eps, noise, clip, out);
+    }
+
+    fn critic_loss(
+        &self,
+        sh: &LossShape,
+        q: &CpuTensor<T>,
+        y: &CpuTensor<T>,
+        w: &CpuTensor<T>,
+        dq: &CpuTensor<T>,
+        stats: &CpuTensor<T>,
+        update: u64,
+    ) {
+        losses::critic_loss(sh, q, y, w, dq, stats, update);
+    }
+
+    fn actor_loss(
+        &self,
+        sh: &LossShape,
+        qa: &CpuTensor<T>,
+        logp: Option<&CpuTensor<T>>,
+        log_alpha: &CpuTensor<T>,
+        w: &CpuTensor<T>,
+        twin_min: bool,
+        dqa: &CpuTensor<T>,
+        stats: &CpuTensor<T>,
+        update: u64,
+    ) {
+        losses::actor_loss(sh, qa, logp, log_alpha, w, twin_min, dqa, stats, update);
+    }
+
+    fn actor_grad(
+        &self,
+        sh: &LossShape,
+        dxa: &CpuTensor<T>,
+        sac: Option<SacGrad<'_, CpuTensor<T>>>,
+        dout: &CpuTensor<T>,
+    ) {
+        losses::actor_grad(sh, dxa, sac, dout);
+    }
+
+    fn alpha_step(
+        &self,
+        sh: &LossShape,
+        logp: &CpuTensor<T>,
+        w_alpha: &CpuTensor<T>,
+        log_alpha: &CpuTensor<T>,
+        alpha_opt: &CpuTensor<T>,
+        stats: &CpuTensor<T>,
+        step: AlphaStep,
+    ) {
+        losses::alpha_step(sh, logp, w_alpha, log_alpha, alpha_opt, stats, step);
     }
 
     fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T>>) {
@@ -673,4 +732,27 @@ static L2_FORCED: AtomicU64 = AtomicU64::new(0);
 #[doc(hidden)]
 pub fn force_l2_bytes(bytes: Option<usize>) {
     L2_FORCED.store(bytes.unwrap_or(0) as u64, Ordering::Relaxed);
+}
+
+/// Normal numbers `counter .. counter + o.len()` of stream `key` into `o`.
+fn randn_into<T: Scalar>(o: &mut [T], key: u64, counter: u64) {
+    let mut i = 0usize;
+    while i < o.len() {
+        let idx = counter + i as u64;
+        let (block, lane) = (idx / 4, (idx % 4) as usize);
+        // f32 backends use the f32 formula so they match the GPU bit for bit in the words
+        // and to rounding in the transcendental functions.
+        let vals: [f64; 4] = if std::mem::size_of::<T>() == 4 {
+            philox::normal_block_f32(key, block).map(|v| v as f64)
+        } else {
+            philox::normal_block_f64(key, block)
+        };
+        for &v in &vals[lane..] {
+            if i >= o.len() {
+                break;
+            }
+            o[i] = T::from_f64(v);
+            i += 1;
+        }
+    }
 }

@@ -18,6 +18,7 @@
 mod elementwise;
 mod gemm;
 mod indexing;
+mod losses;
 mod optim;
 mod random;
 mod reduce;
@@ -31,7 +32,10 @@ use anyhow::{anyhow, bail, Result};
 
 use super::device::describe_adapter;
 use super::view::{Storage, View};
-use super::{AdamStep, Backend, Binary, Blocks, Gemm, RnnBackward, RnnForward, RnnShape, TensorView, Unary};
+use super::{
+    AdamStep, AlphaStep, Backend, Binary, Blocks, Gemm, LossShape, RnnBackward, RnnForward, RnnShape, SacGrad,
+    TensorView, Unary,
+};
 
 pub use gemm::GemmVariant;
 
@@ -44,6 +48,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("optim.wgsl", include_str!("../../../shaders/optim.wgsl")),
     ("random.wgsl", include_str!("../../../shaders/random.wgsl")),
     ("rnn.wgsl", include_str!("../../../shaders/rnn.wgsl")),
+    ("losses.wgsl", include_str!("../../../shaders/losses.wgsl")),
 ];
 
 /// Largest parameter block a kernel takes (bytes of push constants).
@@ -535,6 +540,77 @@ impl Backend for GpuBackend {
 
     fn randn(&self, out: &GpuTensor, key: u64, counter: u64) {
         random::randn(self, out, key, counter);
+    }
+
+    fn randn_streams(&self, out: &GpuTensor, keys: &GpuTensor, counter: u64) {
+        random::randn_streams(self, out, keys, counter);
+    }
+
+    fn td_target(
+        &self,
+        sh: &LossShape,
+        q_next: &GpuTensor,
+        logp: Option<&GpuTensor>,
+        log_alpha: &GpuTensor,
+        rew: &GpuTensor,
+        done: &GpuTensor,
+        gamma: f64,
+        y: &GpuTensor,
+    ) {
+        losses::td_target(self, sh, q_next, logp, log_alpha, rew, done, gamma, y);
+    }
+
+    fn squash(&self, sh: &LossShape, head: &GpuTensor, eps: &GpuTensor, a: &GpuTensor, logp: &GpuTensor) {
+        losses::squash(self, sh, head, eps, a, logp);
+    }
+
+    fn smooth_action(&self, mu: &GpuTensor, eps: &GpuTensor, noise: f64, clip: f64, out: &GpuTensor) {
+        losses::smooth_action(self, mu, eps, noise, clip, out);
+    }
+
+    fn critic_loss(
+        &self,
+        sh: &LossShape,
+        q: &GpuTensor,
+        y: &GpuTensor,
+        w: &GpuTensor,
+        dq: &GpuTensor,
+        stats: &GpuTensor,
+        update: u64,
+    ) {
+        losses::critic_loss(self, sh, q, y, w, dq, stats, update);
+    }
+
+    fn actor_loss(
+        &self,
+        sh: &LossShape,
+        qa: &GpuTensor,
+        logp: Option<&GpuTensor>,
+        log_alpha: &GpuTensor,
+        w: &GpuTensor,
+        twin_min: bool,
+        dqa: &GpuTensor,
+        stats: &GpuTensor,
+        update: u64,
+    ) {
+        losses::actor_loss(self, sh, qa, logp, log_alpha, w, twin_min, dqa, stats, update);
+    }
+
+    fn actor_grad(&self, sh: &LossShape, dxa: &GpuTensor, sac: Option<SacGrad<'_, GpuTensor>>, dout: &GpuTensor) {
+        losses::actor_grad(self, sh, dxa, sac, dout);
+    }
+
+    fn alpha_step(
+        &self,
+        sh: &LossShape,
+        logp: &GpuTensor,
+        w_alpha: &GpuTensor,
+        log_alpha: &GpuTensor,
+        alpha_opt: &GpuTensor,
+        stats: &GpuTensor,
+        step: AlphaStep,
+    ) {
+        losses::alpha_step(self, sh, logp, w_alpha, log_alpha, alpha_opt, stats, step);
     }
 
     fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<GpuTensor>) {
