@@ -390,13 +390,28 @@ impl<B: Backend> SeedRun<B> {
 
     /// Act (uniform random during warm-up), step the environment, store the transition; at an
     /// episode end log it and reset with the next episode's seed.
-    fn act_and_store(&mut self, be: &B, agent: &mut Agent<B>, spec: &rocp_envs::EnvSpec, wall_s: f64) -> Result<()> {
+    fn act_and_store(
+        &mut self,
+        be: &B,
+        agent: &mut Agent<B>,
+        s: usize,
+        spec: &rocp_envs::EnvSpec,
+        wall_s: f64,
+    ) -> Result<()> {
         let step = self.ls.step;
         let a: Vec<f64> = if step < self.cfg.warmup_steps {
             (0..spec.act_dim).map(|_| 2.0 * self.warm_rng.unit() - 1.0).collect()
         } else {
             self.policy.act(be, agent, &self.obs, false)
         };
+        if a.iter().any(|x| !x.is_finite()) {
+            // the updates diverged since the flags were last read: stop with their message
+            let msg = agent.divergences(be).swap_remove(s).unwrap_or_else(|| {
+                format!("the actor's action is {a:?} at step {step}: training diverged")
+            });
+            self.diverge(msg);
+            return Ok(());
+        }
         let st = self.env.step(&a).map_err(|e| anyhow!("seed {}, training step {step}: {e}", self.cfg.seed))?;
         self.ls.ep_ret += if spec.id == "push-r-bump" { (st.reward > 0.0) as u8 as f64 } else { st.reward };
         self.ls.ep_actions.push(a.clone());
@@ -710,8 +725,8 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
     while step < cfg.steps && runs.iter().any(|r| r.running()) {
         // act and store
         let wall = start.elapsed().as_secs_f64();
-        for r in runs.iter_mut().filter(|r| r.running()) {
-            r.act_and_store(be, agent, &spec, wall)?;
+        for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
+            r.act_and_store(be, agent, s, &spec, wall)?;
         }
         // one update of every seed
         if step >= cfg.warmup_steps {
