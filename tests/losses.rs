@@ -229,7 +229,8 @@ fn smooth_action_matches_reference() {
     for n in [1usize, 101, 3000] {
         let mu: Vec<f64> = rng.vec(n).iter().map(|x| 1.2 * x).collect();
         let eps: Vec<f64> = rng.vec(n).iter().map(|x| 3.0 * x).collect();
-        let want: Vec<f64> = mu.iter().zip(&eps).map(|(m, e)| (m + (0.7 * e).clamp(-0.5, 0.5)).clamp(-1.0, 1.0)).collect();
+        let want: Vec<f64> =
+            mu.iter().zip(&eps).map(|(m, e)| (m + (0.7 * e).clamp(-0.5, 0.5)).clamp(-1.0, 1.0)).collect();
         let c = (mu, eps);
         against!(format!("smooth_action n={n}"), 1e-6, vec![want], gpu, smooth_case, &c);
     }
@@ -412,8 +413,7 @@ fn grad_reference(c: &Grad) -> Vec<f64> {
                 out[r * 2 * ad + d] = du;
                 let clamped = !(LOG_STD_MIN..=LOG_STD_MAX).contains(&raw);
                 // ∂u/∂logσ = σε; ∂logπ/∂logσ at fixed u-dependence = −1
-                out[r * 2 * ad + ad + d] =
-                    if clamped { 0.0 } else { du * raw.exp() * eps[r * ad + d] - al * c.w[r] };
+                out[r * 2 * ad + ad + d] = if clamped { 0.0 } else { du * raw.exp() * eps[r * ad + d] - al * c.w[r] };
             }
         }
     }
@@ -438,7 +438,9 @@ fn grad_case<B: Backend>(be: &B, c: &Grad) -> Vec<Vec<f64>> {
 fn actor_grad_matches_reference() {
     let gpu = test_gpu();
     let mut rng = Rng::fresh("actor_grad");
-    for (seeds, critics, rows, act, sac) in [(3, 2, 37, 2, true), (2, 1, 300, 1, false), (2, 2, 41, 3, false), (1, 2, 1, 1, true)] {
+    for (seeds, critics, rows, act, sac) in
+        [(3, 2, 37, 2, true), (2, 1, 300, 1, false), (2, 2, 41, 3, false), (1, 2, 1, 1, true)]
+    {
         let sh = LossShape { seeds, critics, rows, act };
         let n = seeds * rows;
         let sac = sac.then(|| {

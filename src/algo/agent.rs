@@ -792,7 +792,7 @@ impl<B: Backend> Agent<B> {
         let dxa = self.dxq.sub(0, &[ns * nq, n, ad]);
         self.critic.mlp.input_grad(be, &self.critic.ps, n, &self.critic.work, &dqa, f..f + ad, &dxa);
         let dout = self.dout.sub(0, &[ns, n, if sac { 2 * ad } else { ad }]);
-        let through = sac.then(|| SacGrad { head: &head, eps: &eps, a: &a_pi, log_alpha: &self.log_alpha, w: &bt.w });
+        let through = sac.then_some(SacGrad { head: &head, eps: &eps, a: &a_pi, log_alpha: &self.log_alpha, w: &bt.w });
         be.actor_grad(sh, &dxa, through, &dout);
         self.actor.ps.zero_grads(be);
         let dfeat = self.dfeat_head.sub(0, &[ns, n, f]);

@@ -110,6 +110,70 @@ impl LossShape {
     pub fn check_stats<T: TensorView>(&self, op: &str, x: &T) {
         self.want(op, "stats", x, self.seeds * stat::WIDTH);
     }
+
+    // Each op's argument checks, shared by both backends (so a shape error reads the same).
+
+    pub fn check_td_target<T: TensorView>(&self, q_next: &T, logp: Option<&T>, log_alpha: &T, cells: [&T; 3]) {
+        let op = "td_target";
+        self.check_q(op, "q_next", q_next);
+        self.check_seeds(op, "log_alpha", log_alpha, 1);
+        for (name, t) in ["rew", "done", "y"].into_iter().zip(cells).chain(logp.map(|l| ("logp", l))) {
+            self.check_cells(op, name, t);
+        }
+    }
+
+    pub fn check_squash<T: TensorView>(&self, head: &T, eps: &T, a: &T, logp: &T) {
+        let op = "squash";
+        self.check_actions(op, "head", head, 2);
+        self.check_actions(op, "eps", eps, 1);
+        self.check_actions(op, "a", a, 1);
+        self.check_cells(op, "logp", logp);
+    }
+
+    pub fn check_critic_loss<T: TensorView>(&self, q: &T, y: &T, w: &T, dq: &T, stats: &T) {
+        let op = "critic_loss";
+        assert!(self.critics <= 2, "{op}: one or two critics per seed, not {}", self.critics);
+        self.check_q(op, "q", q);
+        self.check_q(op, "dq", dq);
+        self.check_cells(op, "y", y);
+        self.check_cells(op, "w", w);
+        self.check_stats(op, stats);
+    }
+
+    pub fn check_actor_loss<T: TensorView>(&self, qa: &T, logp: Option<&T>, log_alpha: &T, w: &T, dqa: &T, stats: &T) {
+        let op = "actor_loss";
+        assert!(self.critics <= 2, "{op}: one or two critics per seed, not {}", self.critics);
+        self.check_q(op, "qa", qa);
+        self.check_q(op, "dqa", dqa);
+        self.check_cells(op, "w", w);
+        self.check_seeds(op, "log_alpha", log_alpha, 1);
+        self.check_stats(op, stats);
+        if let Some(l) = logp {
+            self.check_cells(op, "logp", l);
+        }
+    }
+
+    pub fn check_actor_grad<T: TensorView>(&self, dxa: &T, sac: Option<&SacGrad<'_, T>>, dout: &T) {
+        let op = "actor_grad";
+        self.check_actions(op, "dxa", dxa, self.critics);
+        self.check_actions(op, "dout", dout, if sac.is_some() { 2 } else { 1 });
+        if let Some(g) = sac {
+            self.check_actions(op, "head", g.head, 2);
+            self.check_actions(op, "eps", g.eps, 1);
+            self.check_actions(op, "a", g.a, 1);
+            self.check_seeds(op, "log_alpha", g.log_alpha, 1);
+            self.check_cells(op, "w", g.w);
+        }
+    }
+
+    pub fn check_alpha_step<T: TensorView>(&self, logp: &T, w_alpha: &T, log_alpha: &T, alpha_opt: &T, stats: &T) {
+        let op = "alpha_step";
+        self.check_cells(op, "logp", logp);
+        self.check_cells(op, "w_alpha", w_alpha);
+        self.check_seeds(op, "log_alpha", log_alpha, 1);
+        self.check_seeds(op, "alpha_opt", alpha_opt, 3);
+        self.check_stats(op, stats);
+    }
 }
 
 /// The 64-bit stream key of a seed as four 16-bit halves, each exact in any float type (the

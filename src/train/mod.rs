@@ -406,9 +406,10 @@ impl<B: Backend> SeedRun<B> {
         };
         if a.iter().any(|x| !x.is_finite()) {
             // the updates diverged since the flags were last read: stop with their message
-            let msg = agent.divergences(be).swap_remove(s).unwrap_or_else(|| {
-                format!("the actor's action is {a:?} at step {step}: training diverged")
-            });
+            let msg = agent
+                .divergences(be)
+                .swap_remove(s)
+                .unwrap_or_else(|| format!("the actor's action is {a:?} at step {step}: training diverged"));
             self.diverge(msg);
             return Ok(());
         }

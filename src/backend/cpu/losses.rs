@@ -65,11 +65,7 @@ pub(super) fn td_target<T: Scalar>(
     y: &CpuTensor<T>,
 ) {
     let op = "td_target";
-    sh.check_q(op, "q_next", q_next);
-    sh.check_seeds(op, "log_alpha", log_alpha, 1);
-    for (name, t) in [("rew", rew), ("done", done), ("y", y)].into_iter().chain(logp.map(|l| ("logp", l))) {
-        sh.check_cells(op, name, t);
-    }
+    sh.check_td_target(q_next, logp, log_alpha, [rew, done, y]);
     no_alias(op, y, &[q_next, log_alpha, rew, done]);
     if let Some(l) = logp {
         no_alias(op, y, &[l]);
@@ -97,10 +93,7 @@ pub(super) fn squash<T: Scalar>(
     logp: &CpuTensor<T>,
 ) {
     let op = "squash";
-    sh.check_actions(op, "head", head, 2);
-    sh.check_actions(op, "eps", eps, 1);
-    sh.check_actions(op, "a", a, 1);
-    sh.check_cells(op, "logp", logp);
+    sh.check_squash(head, eps, a, logp);
     no_alias(op, a, &[head, eps, logp]);
     no_alias(op, logp, &[head, eps]);
     let (h, e, ad) = (get(head), get(eps), sh.act);
@@ -157,11 +150,7 @@ pub(super) fn critic_loss<T: Scalar>(
     update: u64,
 ) {
     let op = "critic_loss";
-    sh.check_q(op, "q", q);
-    sh.check_q(op, "dq", dq);
-    sh.check_cells(op, "y", y);
-    sh.check_cells(op, "w", w);
-    sh.check_stats(op, stats);
+    sh.check_critic_loss(q, y, w, dq, stats);
     no_alias(op, dq, &[q, y, w, stats]);
     no_alias(op, stats, &[q, y, w]);
     let (qv, yv, wv, mut st) = (get(q), get(y), get(w), get(stats));
@@ -213,13 +202,8 @@ pub(super) fn actor_loss<T: Scalar>(
     update: u64,
 ) {
     let op = "actor_loss";
-    sh.check_q(op, "qa", qa);
-    sh.check_q(op, "dqa", dqa);
-    sh.check_cells(op, "w", w);
-    sh.check_seeds(op, "log_alpha", log_alpha, 1);
-    sh.check_stats(op, stats);
+    sh.check_actor_loss(qa, logp, log_alpha, w, dqa, stats);
     if let Some(l) = logp {
-        sh.check_cells(op, "logp", l);
         no_alias(op, dqa, &[l]);
         no_alias(op, stats, &[l]);
     }
@@ -263,7 +247,7 @@ pub(super) fn actor_grad<T: Scalar>(
 ) {
     let op = "actor_grad";
     let (k, n, ad) = (sh.critics, sh.rows, sh.act);
-    sh.check_actions(op, "dxa", dxa, k);
+    sh.check_actor_grad(dxa, sac.as_ref(), dout);
     no_alias(op, dout, &[dxa]);
     let dx = get(dxa);
     // da: the sum over the seed's critics
@@ -275,16 +259,9 @@ pub(super) fn actor_grad<T: Scalar>(
         }
     }
     let Some(g) = sac else {
-        sh.check_actions(op, "dout", dout, 1);
         put(dout, &da);
         return;
     };
-    sh.check_actions(op, "dout", dout, 2);
-    sh.check_actions(op, "head", g.head, 2);
-    sh.check_actions(op, "eps", g.eps, 1);
-    sh.check_actions(op, "a", g.a, 1);
-    sh.check_seeds(op, "log_alpha", g.log_alpha, 1);
-    sh.check_cells(op, "w", g.w);
     no_alias(op, dout, &[g.head, g.eps, g.a, g.log_alpha, g.w]);
     let (head, eps, a, la, w) = (get(g.head), get(g.eps), get(g.a), get(g.log_alpha), get(g.w));
     let mut out = vec![0.0; sh.seeds * n * 2 * ad];
@@ -317,11 +294,7 @@ pub(super) fn alpha_step<T: Scalar>(
     step: AlphaStep,
 ) {
     let op = "alpha_step";
-    sh.check_cells(op, "logp", logp);
-    sh.check_cells(op, "w_alpha", w_alpha);
-    sh.check_seeds(op, "log_alpha", log_alpha, 1);
-    sh.check_seeds(op, "alpha_opt", alpha_opt, 3);
-    sh.check_stats(op, stats);
+    sh.check_alpha_step(logp, w_alpha, log_alpha, alpha_opt, stats);
     for out in [log_alpha, alpha_opt, stats] {
         no_alias(op, out, &[logp, w_alpha]);
     }

@@ -78,11 +78,7 @@ pub(super) fn td_target(
     y: &GpuTensor,
 ) {
     let op = "td_target";
-    sh.check_q(op, "q_next", q_next);
-    sh.check_seeds(op, "log_alpha", log_alpha, 1);
-    for (name, t) in [("rew", rew), ("done", done), ("y", y)].into_iter().chain(logp.map(|l| ("logp", l))) {
-        sh.check_cells(op, name, t);
-    }
+    sh.check_td_target(q_next, logp, log_alpha, [rew, done, y]);
     let lp = logp.unwrap_or(&be.dummy);
     let mut p = params(sh, &[q_next, lp, log_alpha, rew, done, y]);
     p.flags = logp.is_some() as u32;
@@ -100,10 +96,7 @@ pub(super) fn squash(
     logp: &GpuTensor,
 ) {
     let op = "squash";
-    sh.check_actions(op, "head", head, 2);
-    sh.check_actions(op, "eps", eps, 1);
-    sh.check_actions(op, "a", a, 1);
-    sh.check_cells(op, "logp", logp);
+    sh.check_squash(head, eps, a, logp);
     let p = params(sh, &[head, eps, a, logp]);
     let reads = [Some(head), Some(eps), None, None, None, None];
     launch(be, op, reads, [Some(a), Some(logp), None], &p, be.grid_1d(sh.seeds * sh.rows, 256));
@@ -131,12 +124,7 @@ pub(super) fn critic_loss(
     update: u64,
 ) {
     let op = "critic_loss";
-    sh.check_q(op, "q", q);
-    sh.check_q(op, "dq", dq);
-    sh.check_cells(op, "y", y);
-    sh.check_cells(op, "w", w);
-    sh.check_stats(op, stats);
-    assert!(sh.critics <= 2, "critic_loss: one or two critics per seed");
+    sh.check_critic_loss(q, y, w, dq, stats);
     let mut p = params(sh, &[q, y, w, dq, stats]);
     p.update = update_no(update);
     let reads = [Some(q), Some(y), Some(w), None, None, None];
@@ -157,15 +145,7 @@ pub(super) fn actor_loss(
     update: u64,
 ) {
     let op = "actor_loss";
-    sh.check_q(op, "qa", qa);
-    sh.check_q(op, "dqa", dqa);
-    sh.check_cells(op, "w", w);
-    sh.check_seeds(op, "log_alpha", log_alpha, 1);
-    sh.check_stats(op, stats);
-    assert!(sh.critics <= 2, "actor_loss: one or two critics per seed");
-    if let Some(l) = logp {
-        sh.check_cells(op, "logp", l);
-    }
+    sh.check_actor_loss(qa, logp, log_alpha, w, dqa, stats);
     let mut p = params(sh, &[qa, logp.unwrap_or(&be.dummy), log_alpha, w, dqa, stats]);
     p.flags = logp.is_some() as u32 | (twin_min as u32) << 1;
     p.update = update_no(update);
@@ -181,25 +161,14 @@ pub(super) fn actor_grad(
     dout: &GpuTensor,
 ) {
     let op = "actor_grad";
-    sh.check_actions(op, "dxa", dxa, sh.critics);
+    sh.check_actor_grad(dxa, sac.as_ref(), dout);
     let d = &be.dummy;
     let (mut p, reads) = match &sac {
-        None => {
-            sh.check_actions(op, "dout", dout, 1);
-            (params(sh, &[dxa, d, d, d, d, d, dout]), [Some(dxa), None, None, None, None, None])
-        }
-        Some(g) => {
-            sh.check_actions(op, "dout", dout, 2);
-            sh.check_actions(op, "head", g.head, 2);
-            sh.check_actions(op, "eps", g.eps, 1);
-            sh.check_actions(op, "a", g.a, 1);
-            sh.check_seeds(op, "log_alpha", g.log_alpha, 1);
-            sh.check_cells(op, "w", g.w);
-            (
-                params(sh, &[dxa, g.head, g.eps, g.a, g.log_alpha, g.w, dout]),
-                [Some(dxa), Some(g.head), Some(g.eps), Some(g.a), Some(g.log_alpha), Some(g.w)],
-            )
-        }
+        None => (params(sh, &[dxa, d, d, d, d, d, dout]), [Some(dxa), None, None, None, None, None]),
+        Some(g) => (
+            params(sh, &[dxa, g.head, g.eps, g.a, g.log_alpha, g.w, dout]),
+            [Some(dxa), Some(g.head), Some(g.eps), Some(g.a), Some(g.log_alpha), Some(g.w)],
+        ),
     };
     p.flags = sac.is_some() as u32;
     launch(be, op, reads, [Some(dout), None, None], &p, be.grid_1d(sh.seeds * sh.rows * sh.act, 256));
@@ -217,11 +186,7 @@ pub(super) fn alpha_step(
     step: AlphaStep,
 ) {
     let op = "alpha_step";
-    sh.check_cells(op, "logp", logp);
-    sh.check_cells(op, "w_alpha", w_alpha);
-    sh.check_seeds(op, "log_alpha", log_alpha, 1);
-    sh.check_seeds(op, "alpha_opt", alpha_opt, 3);
-    sh.check_stats(op, stats);
+    sh.check_alpha_step(logp, w_alpha, log_alpha, alpha_opt, stats);
     let mut p = params(sh, &[logp, w_alpha, log_alpha, alpha_opt, stats]);
     p.flags = step.autotune as u32;
     p.f[0] = step.lr as f32;
