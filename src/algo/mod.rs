@@ -7,8 +7,8 @@
 //! | `rsac-share` | SAC | one summarizer shared by actor and critics, trained by the critic losses only |
 //!
 //! A transition batch is a batch of length-1 sequences, so the same update code serves both.
-//! Networks run on the backend; the losses are a few thousand numbers per update and are
-//! computed on the host in f64, written out like the paper's equations (see `agent.rs`).
+//! Everything of an update runs on the backend, the losses too (`backend::losses`), one named
+//! op per step of the paper's equations (see `agent.rs`).
 
 pub mod acting;
 pub mod agent;
