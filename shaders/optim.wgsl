@@ -51,14 +51,15 @@ fn polyak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     P[p.p_off + i] = p.a * P[p.p_off + i] + (1.0 - p.a) * In[p.in_off + i];
 }
 
-// a = max_norm, In[in_off] = sum of squares: P *= min(1, max_norm / norm); a NaN norm spreads.
+// a = max_norm, m_off = row length, In[in_off + row] = the row's sum of squares:
+// P *= min(1, max_norm / norm) per row; a NaN norm spreads.
 @compute @workgroup_size(WG, 1, 1)
 fn clip_by_norm(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
     if (i >= p.n) {
         return;
     }
-    let norm = sqrt(In[p.in_off]);
+    let norm = sqrt(In[p.in_off + i / p.m_off]);
     var scale = 1.0;
     if (norm > p.a || is_nan(norm)) {
         scale = p.a / norm;

@@ -51,12 +51,14 @@ fn sum_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
 const RED_WG: u32 = 256u;
 var<workgroup> partial: array<f32, 256>;
 
-// A single workgroup: strided partial sums, then a tree in workgroup memory.
+// One workgroup per row of n elements (grid [rows, 1, 1]): strided partial sums, then a tree in
+// workgroup memory.
 @compute @workgroup_size(256, 1, 1)
-fn sum_squares(@builtin(local_invocation_id) lid: vec3<u32>) {
+fn sum_squares(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     var s = 0.0;
+    let row = p.x_off + wid.x * p.n;
     for (var i = lid.x; i < p.n; i = i + RED_WG) {
-        let x = X[p.x_off + i];
+        let x = X[row + i];
         s = s + x * x;
     }
     partial[lid.x] = s;
@@ -68,6 +70,6 @@ fn sum_squares(@builtin(local_invocation_id) lid: vec3<u32>) {
         workgroupBarrier();
     }
     if (lid.x == 0u) {
-        O[p.o_off] = partial[0];
+        O[p.o_off + wid.x] = partial[0];
     }
 }

@@ -430,8 +430,14 @@ fn batched_seeds_match_one_agent_per_seed() {
     let mut rng = Rng::fresh("batched seeds");
     let (od, ad, t) = (3, 1, 6);
     let seeds = [11u64, 22, 33];
-    for id in ["rsac", "rsac-share", "rtd3", "rdpg", "td3", "sac", "ddpg"] {
-        let cfg = small(id);
+    // every agent, and two with gradient clipping tight enough to act (one norm per seed)
+    let cases = ["rsac", "rsac-share", "rtd3", "rdpg", "td3", "sac", "ddpg", "rsac+clip", "sac+clip"];
+    for case in cases {
+        let (id, clip) = case.split_once('+').map(|(a, _)| (a, true)).unwrap_or((case, false));
+        let mut cfg = small(id);
+        if clip {
+            cfg.grad_clip = Some(0.05);
+        }
         let rec = cfg.recurrent();
         let (tm, bm) = if rec { (t, 2) } else { (1, 16) };
         // seed s's episodes are padded from step 2 + s on (different lengths per seed)

@@ -352,7 +352,17 @@ fn optim_case<B: Backend>(be: &B, n: usize, seed: u64) -> Vec<Vec<f64>> {
     let unclipped = up(be, &rng.vec(n), &[n]);
     let big = up(be, &[1e12], &[1]);
     be.clip_by_norm(&unclipped, &big, 1e7); // norm 1e6 < max: unchanged
+                                            // per row (one norm per seed): 3 rows, the middle one scaled up so that only it clips
+    let rows: Vec<f64> =
+        rng.vec(3 * n).iter().enumerate().map(|(i, x)| if i / n == 1 { 40.0 * x } else { x / 4.0 }).collect();
+    let rowed = up(be, &rows, &[3, n]);
+    let rs = poisoned(be, &[5]).sub(1, &[3]);
+    be.sum_squares(&rowed, &rs);
+    let max = (0.3 * n as f64).sqrt() as f32; // between the small rows' norms and the big one's
+    be.clip_by_norm(&rowed, &rs, max);
     vec![
+        down(be, &rs),
+        down(be, &rowed),
         down(be, &pbuf),
         down(be, &m),
         down(be, &v),
@@ -370,6 +380,16 @@ fn optimiser_ops_match() {
     for &n in &[1usize, 3, 17, 257, 100_003] {
         let seed = rng.next_u64();
         parity!(format!("adam/polyak/norm n={n}"), 5e-6, gpus, optim_case, n, seed);
+        // the middle row clipped to the norm, the others untouched
+        let be = CpuBackend::<f64>::new();
+        let out = optim_case(&be, n, seed);
+        let (norms, rows) = (&out[0], &out[1]);
+        let max = (0.3 * n as f64).sqrt() as f32 as f64;
+        for r in 0..3 {
+            let after: f64 = rows[r * n..(r + 1) * n].iter().map(|x| x * x).sum::<f64>().sqrt();
+            let want = norms[r].sqrt().min(max);
+            assert!((after - want).abs() <= 1e-9 * want.max(1.0), "n={n} row {r}: norm {after} vs {want}");
+        }
     }
 }
 

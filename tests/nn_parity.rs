@@ -51,7 +51,7 @@ fn run<B: Backend>(be: &B, c: Case, adam_grads: Option<&[f64]>) -> Vec<Vec<f64>>
         );
     }
     let scratch = be.zeros(&[1]);
-    ps.adam(be, 1e-2, None, &scratch);
+    ps.adam(be, 1e-2, None);
     vec![o, grads, down(be, &dx), down(be, &ps.values)]
 }
 

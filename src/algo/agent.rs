@@ -29,7 +29,7 @@ use anyhow::{bail, Context, Result};
 use super::{AgentConfig, Encoder, Rule};
 use crate::backend::losses::{self, stat, AlphaStep, LossShape, SacGrad};
 use crate::backend::{Act, Backend, Binary, Blocks, Scalar, TensorView};
-use crate::nn::{HostRng, Mlp, MlpWork, Params, ParamsBuilder, Rnn, RnnState, RnnWork};
+use crate::nn::{Clip, HostRng, Mlp, MlpWork, Params, ParamsBuilder, Rnn, RnnState, RnnWork};
 use crate::replay::Batch;
 
 /// A summarizer with its optional target.
@@ -229,6 +229,8 @@ pub struct Agent<B: Backend> {
     next: B::Tensor,
     tmp: [B::Tensor; 2],
     scratch: B::Tensor,
+    /// Gradient-norm clipping (`grad_clip`), one norm per seed and network.
+    clip: Option<Clip<B>>,
 }
 
 fn host<B: Backend>(be: &B, t: &B::Tensor) -> Vec<f64> {
@@ -325,7 +327,6 @@ impl<B: Backend> Agent<B> {
     ) -> Self {
         assert!(!seeds.is_empty(), "an agent needs at least one seed");
         let ns = seeds.len();
-        assert!(ns == 1 || cfg.grad_clip.is_none(), "grad_clip clips one norm per parameter set: one seed only");
         let nq = cfg.critics();
         let in_dim = if cfg.prev_action && cfg.recurrent() { obs_dim + act_dim } else { obs_dim };
         let h = cfg.rnn_hidden;
@@ -399,6 +400,14 @@ impl<B: Backend> Agent<B> {
         let fa = feat + act_dim;
         let per_net_q = cfg.encoder == Encoder::PerNetwork;
         let keys: Vec<f64> = seeds.iter().flat_map(|&s| losses::key_words(noise_key(s))).collect();
+        let entries = [Some(&actor.ps), Some(&critic.ps)]
+            .into_iter()
+            .chain([&actor_enc, &critic_enc, &shared].map(|e| e.as_ref().map(|e| &e.ps)))
+            .flatten()
+            .map(|ps| ps.entries.len())
+            .max()
+            .unwrap_or(1);
+        let clip = cfg.grad_clip.map(|c| Clip::new(be, c as f32, ns, entries));
         Agent {
             log_alpha: from_f64(be, &vec![cfg.alpha_init.ln(); ns], &[ns]),
             alpha_opt: z(3 * ns),
@@ -420,6 +429,7 @@ impl<B: Backend> Agent<B> {
             next: z(ns * rows * feat),
             tmp: [z(2 * ns * rows * feat), z(ns * rows * feat)],
             scratch: z(1),
+            clip,
             cfg,
             obs_dim,
             act_dim,
@@ -527,8 +537,8 @@ impl<B: Backend> Agent<B> {
         (0..n).map(|_| self.rng[s].normal()).collect()
     }
 
-    fn adam(be: &B, ps: &mut Params<B>, lr: f64, clip: Option<f64>, scratch: &B::Tensor) {
-        ps.adam(be, lr as f32, clip.map(|c| c as f32), scratch);
+    fn adam(be: &B, ps: &mut Params<B>, lr: f64, clip: &Option<Clip<B>>) {
+        ps.adam(be, lr as f32, clip.as_ref());
     }
 
     /// One gradient update of a one-seed agent on `batch`, and its statistics.
@@ -687,7 +697,7 @@ impl<B: Backend> Agent<B> {
         if with_enc {
             self.critic_encoder_step(be, &dxq, if enc_kind == Encoder::PerNetwork { obs_q } else { obs }, t, b, enc_lr);
         }
-        Self::adam(be, &mut self.critic.ps, cfg.lr, cfg.grad_clip, &self.scratch);
+        Self::adam(be, &mut self.critic.ps, cfg.lr, &self.clip);
         self.updates += 1;
 
         // 4. actor (TD3: every policy_delay updates), and 5. SAC's temperature
@@ -750,7 +760,7 @@ impl<B: Backend> Agent<B> {
         }
         enc.ps.zero_grads(be);
         enc.rnn.backward(be, &enc.ps, x, t + 1, b, &enc.work, None, &dfeat, None);
-        Self::adam(be, &mut enc.ps, lr, self.cfg.grad_clip, &self.scratch);
+        Self::adam(be, &mut enc.ps, lr, &self.clip);
     }
 
     /// Steps 4 and 5: the actor (and its summarizer) on `masked-mean(α log π − min_k Q_k)` (or
@@ -813,9 +823,9 @@ impl<B: Backend> Agent<B> {
             be.copy_blocks(None, &full.sub(n * f, &[ns * seq - n * f]), &Blocks::rows(ns, b * f, 0, seq));
             enc.ps.zero_grads(be);
             enc.rnn.backward(be, &enc.ps, &bt.obs, t + 1, b, &enc.work, None, &full, None);
-            Self::adam(be, &mut enc.ps, cfg.encoder_lr.unwrap_or(cfg.lr), cfg.grad_clip, &self.scratch);
+            Self::adam(be, &mut enc.ps, cfg.encoder_lr.unwrap_or(cfg.lr), &self.clip);
         }
-        Self::adam(be, &mut self.actor.ps, cfg.lr, cfg.grad_clip, &self.scratch);
+        Self::adam(be, &mut self.actor.ps, cfg.lr, &self.clip);
 
         // 5. temperature
         if sac {
@@ -1026,8 +1036,9 @@ impl<B: Backend> Agent<B> {
         let mut bad: Vec<Option<String>> = vec![None; ns];
         for (name, ps) in self.named_sets() {
             let all = if ns == 1 {
-                be.sum_squares(&ps.values, &self.scratch);
-                host(be, &self.scratch)
+                let one = self.scratch.sub(0, &[1]);
+                be.sum_squares(&ps.values, &one);
+                host(be, &one)
             } else {
                 host(be, &ps.values)
             };

@@ -386,11 +386,13 @@ pub trait Backend {
     /// `target = rho · target + (1 − rho) · source`, in place.
     fn polyak(&self, target: &Self::Tensor, source: &Self::Tensor, rho: f32);
 
-    /// `out[0] = Σ x²` (for gradient norms; `out` has one element).
+    /// Row sums of squares: with `G = out.len()` rows, `x` is `[G, L]` and `out[g] = Σ_i x[g, i]²`
+    /// (for gradient norms; one row: the whole view; one row per seed: per-seed norms).
     fn sum_squares(&self, x: &Self::Tensor, out: &Self::Tensor);
 
-    /// In place: `g *= min(1, max_norm / sqrt(sumsq[0]))` (gradient-norm clipping that stays on
-    /// the device).
+    /// In place, per row: with `G = sumsq.len()` rows of `g` (`[G, L]`),
+    /// `g[r, :] *= min(1, max_norm / sqrt(sumsq[r]))` (gradient-norm clipping that stays on the
+    /// device; a NaN norm spreads).
     fn clip_by_norm(&self, g: &Self::Tensor, sumsq: &Self::Tensor, max_norm: f32);
 
     /// Standard normal noise from the counter-based Philox4x32-10 generator: element `i` of

@@ -12,5 +12,5 @@ pub mod rnn;
 pub use init::HostRng;
 pub use linear::Linear;
 pub use mlp::{Mlp, MlpWork};
-pub use params::{Params, ParamsBuilder};
+pub use params::{Clip, Params, ParamsBuilder};
 pub use rnn::{Rnn, RnnState, RnnWork};

@@ -100,6 +100,23 @@ pub struct Params<B: Backend> {
     pub step: u32,
 }
 
+/// Gradient-norm clipping of a parameter set that holds `groups` seeds' networks (every
+/// entry's modules split into equal groups): one norm per group, so each seed is clipped as its
+/// one-seed run would be. Device scratch for sets of up to `entries` entries.
+pub struct Clip<B: Backend> {
+    pub max_norm: f32,
+    pub groups: usize,
+    /// `[entries, groups]` sums of squares per entry, and their total per group.
+    parts: B::Tensor,
+    norms: B::Tensor,
+}
+
+impl<B: Backend> Clip<B> {
+    pub fn new(be: &B, max_norm: f32, groups: usize, entries: usize) -> Self {
+        Clip { max_norm, groups, parts: be.zeros(&[entries.max(1) * groups]), norms: be.zeros(&[groups]) }
+    }
+}
+
 impl<B: Backend> Params<B> {
     pub fn entry(&self, name: &str) -> &Entry {
         self.entries.iter().find(|e| e.name == name).unwrap_or_else(|| panic!("no parameter named {name}"))
@@ -123,11 +140,25 @@ impl<B: Backend> Params<B> {
         be.fill(&self.grads, 0.0);
     }
     /// One Adam step on all parameters (PyTorch defaults: betas 0.9/0.999, eps 1e-8), with
-    /// optional gradient-norm clipping on the device first.
-    pub fn adam(&mut self, be: &B, lr: f32, clip_norm: Option<f32>, scratch: &B::Tensor) {
-        if let Some(c) = clip_norm {
-            be.sum_squares(&self.grads, scratch);
-            be.clip_by_norm(&self.grads, scratch, c);
+    /// optional gradient-norm clipping on the device first: one norm per group when the set
+    /// holds `groups` seeds' networks (every entry's modules split into equal groups), so each
+    /// seed is clipped as its one-seed run would be. `scratch` holds
+    /// [`Params::clip_scratch`] values.
+    /// One Adam step on all parameters (PyTorch defaults: betas 0.9/0.999, eps 1e-8), with
+    /// optional gradient-norm clipping on the device first (see [`Clip`]).
+    pub fn adam(&mut self, be: &B, lr: f32, clip: Option<&Clip<B>>) {
+        if let Some(c) = clip {
+            // per entry and group (a contiguous [groups, L] view of the entry), then summed
+            let (e, g) = (self.entries.len(), c.groups);
+            assert!(e * g <= c.parts.len(), "clip scratch for {} entries, the set has {e}", c.parts.len() / g);
+            let parts = c.parts.sub(0, &[e * g]);
+            for (j, en) in self.entries.iter().enumerate() {
+                be.sum_squares(&self.grads.sub(en.offset, &[en.len()]), &parts.sub(j * g, &[g]));
+            }
+            be.sum_rows(&parts.reshape(&[1, e, g]), None, &c.norms.reshape(&[1, g]), false, false);
+            for en in &self.entries {
+                be.clip_by_norm(&self.grads.sub(en.offset, &[en.len()]), &c.norms, c.max_norm);
+            }
         }
         self.step += 1;
         be.adam(&self.values, &self.grads, &self.m, &self.v, AdamStep::new(lr, self.step));

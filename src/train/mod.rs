@@ -696,9 +696,6 @@ fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: bool) -> Result<
 /// The batched agent of `cfgs` (one config per seed) and each seed's state.
 fn prepare<B: Backend>(be: &B, cfgs: Vec<Config>, dirs: Vec<Option<PathBuf>>) -> Result<(Agent<B>, Vec<SeedRun<B>>)> {
     let acfg = cfgs[0].agent()?;
-    if cfgs.len() > 1 && acfg.grad_clip.is_some() {
-        bail!("grad_clip clips one norm per network and cannot be batched over seeds yet: train the seeds one at a time, or --set grad_clip=none");
-    }
     let spec = *rocp_envs::spec_of(&cfgs[0].env).map_err(|e| anyhow!("{e}"))?;
     let t_max = if acfg.recurrent() { spec.max_steps } else { 1 };
     let agent_seeds: Vec<u64> = cfgs.iter().map(|c| c.seed.wrapping_mul(0x9E37_79B9).wrapping_add(17)).collect();

@@ -556,21 +556,33 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn sum_squares(&self, x: &CpuTensor<T>, out: &CpuTensor<T>) {
-        assert_eq!(out.len(), 1, "sum_squares: out must have one element");
+        let rows = out.len();
+        assert!(rows > 0 && x.len() % rows == 0, "sum_squares: {:?} is not {rows} rows", x.shape);
         no_alias("sum_squares", out, &[x]);
-        // Accumulated in f64: the f32 executor should not lose digits on long parameter vectors.
-        let s = x.r()[x.range()].iter().fold(0.0f64, |s, &v| s + v.to_f64() * v.to_f64());
-        out.w()[out.offset] = T::from_f64(s);
+        let len = x.len() / rows;
+        let xs = x.r();
+        let mut o = out.w();
+        for r in 0..rows {
+            // Accumulated in f64: the f32 executor should not lose digits on long vectors.
+            let row = &xs[x.offset + r * len..][..len];
+            o[out.offset + r] = T::from_f64(row.iter().fold(0.0f64, |s, &v| s + v.to_f64() * v.to_f64()));
+        }
     }
 
     fn clip_by_norm(&self, g: &CpuTensor<T>, sumsq: &CpuTensor<T>, max_norm: f32) {
+        let rows = sumsq.len();
+        assert!(rows > 0 && g.len() % rows == 0, "clip_by_norm: {:?} is not {rows} rows", g.shape);
         no_alias("clip_by_norm", g, &[sumsq]);
-        let norm = sumsq.r()[sumsq.offset].sqrt();
+        let len = g.len() / rows;
         let maxn = T::from_f64(max_norm as f64);
-        // NaN norm gives a NaN scale, so a diverged gradient stays visible.
-        let scale = if norm > maxn || norm.is_nan() { maxn / norm } else { T::ONE };
-        let r = g.range();
-        g.w()[r].iter_mut().for_each(|x| *x = *x * scale);
+        let ss = sumsq.r();
+        let mut gw = g.w();
+        for r in 0..rows {
+            let norm = ss[sumsq.offset + r].sqrt();
+            // NaN norm gives a NaN scale, so a diverged gradient stays visible.
+            let scale = if norm > maxn || norm.is_nan() { maxn / norm } else { T::ONE };
+            gw[g.offset + r * len..][..len].iter_mut().for_each(|x| *x = *x * scale);
+        }
     }
 
     fn randn(&self, out: &CpuTensor<T>, key: u64, counter: u64) {

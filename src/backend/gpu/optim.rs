@@ -71,8 +71,12 @@ pub(super) fn polyak(be: &GpuBackend, target: &GpuTensor, source: &GpuTensor, rh
 }
 
 pub(super) fn clip_by_norm(be: &GpuBackend, g: &GpuTensor, sumsq: &GpuTensor, max_norm: f32) {
+    let rows = sumsq.len();
+    assert!(rows > 0 && g.len() % rows == 0, "clip_by_norm: {:?} is not {rows} rows", g.shape);
     no_alias("clip_by_norm", g, &[sumsq]);
-    let p = Params { in_off: sumsq.off(), p_off: g.off(), a: max_norm, ..params(g.len()) };
+    // m_off carries the row length
+    let p =
+        Params { in_off: sumsq.off(), p_off: g.off(), m_off: (g.len() / rows) as u32, a: max_norm, ..params(g.len()) };
     let key = GpuBackend::kernel_key("optim.wgsl", "clip_by_norm", 1, 1);
     be.dispatch(key, &[sumsq, g], &p, be.grid_1d(g.len(), WG));
 }

@@ -46,18 +46,20 @@ pub(super) fn sum_rows(
 }
 
 pub(super) fn sum_squares(be: &GpuBackend, x: &GpuTensor, out: &GpuTensor) {
-    assert_eq!(out.len(), 1, "sum_squares: out must have one element");
+    let rows = out.len();
+    assert!(rows > 0 && x.len() % rows == 0, "sum_squares: {:?} is not {rows} rows", x.shape);
     no_alias("sum_squares", out, &[x]);
     let p = Params {
         modules: 0,
-        rows: 0,
+        rows: rows as u32,
         cols: 0,
         flags: 0,
         x_off: x.off(),
         mask_off: 0,
         o_off: out.off(),
-        n: x.len() as u32,
+        n: (x.len() / rows) as u32,
     };
     let key = GpuBackend::kernel_key("reduce.wgsl", "sum_squares", 2, 1);
-    be.dispatch(key, &[x, &be.dummy, out], &p, [1, 1, 1]);
+    // one workgroup per row
+    be.dispatch(key, &[x, &be.dummy, out], &p, [rows as u32, 1, 1]);
 }
