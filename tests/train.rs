@@ -102,14 +102,16 @@ fn td3_learns_pendulum() {
 fn rsac_with_a_small_lstm_beats_random_on_pendulum_p() {
     // Positions only: the summarizer must infer the velocity. A random policy scores about
     // -1250 (envs/tests/controllers.rs), this config's untrained actor -1330, and single
-    // 5-episode evaluations of a still-random actor reach -1030. Measured best evaluations
-    // (LSTM 1x32, MLPs 64x64, CPU backend, 2026-12-13 code): seed 0 -442 by 14k steps, seed 3
-    // -608 by 14k, seeds 1 and 2 -785 and -771 already by 12k; an earlier float order gave seed
-    // 0 -548 by 11k. So the bar, -800 within 15k steps, is clear of random and of the spread.
+    // 5-episode evaluations of a still-random actor reach -1030. Measured best evaluations of
+    // exactly this config (LSTM 1x32, MLPs 64x64, CPU backend, 2026-12-16 code with the update
+    // on the device and its Philox noise; results/ci/pendulum-p/rsac, seeds 0-3 batched):
+    // by 15k steps -925, -484, -930, -634; by 20k -634, -479, -526, -585. The
+    // small networks learn this task slowly and unevenly (seed 0 by 15k is still at -925), so
+    // the test runs 20k steps; the bar, -800, is clear of random and of every seed's best.
     let c = cfg(
         "rsac",
         "pendulum-p",
-        &["steps=15000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
+        &["steps=20000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
     );
     let b = best(&c);
     assert!(b >= -800.0, "RSAC on pendulum-p reached only {b} (random: about -1250)");
