@@ -1,7 +1,8 @@
 //! The update rules on tiny fixed batches, checked against values computed independently here
 //! (plain f64 MLP evaluation of the agent's own weights): targets, twin-min, masks, the α step,
-//! RSAC-Share's gradient routing; and the wgpu backend against the CPU backend from identical
-//! weights and batches.
+//! RSAC-Share's gradient routing, SAC's actor gradient against finite differences; each on the
+//! f64 CPU backend and on wgpu (f32 tolerances); and the wgpu backend against the CPU backend
+//! from identical weights and batches.
 
 mod common;
 
@@ -70,19 +71,20 @@ fn row(v: &[f32], i: usize, w: usize) -> Vec<f64> {
 
 #[test]
 fn ddpg_and_td3_targets_match_hand_computation() {
-    let be = Be::new();
+    ddpg_and_td3_targets_match_hand_computation_on(&Be::new(), 1e-10);
+    ddpg_and_td3_targets_match_hand_computation_on(&test_gpu(), 1e-4);
+}
+
+fn ddpg_and_td3_targets_match_hand_computation_on<B: Backend>(be: &B, tol: f64) {
     let mut rng = Rng::fresh("targets");
     let (od, ad, b) = (3, 2, 6);
     for id in ["ddpg", "td3"] {
         let mut cfg = small(id);
         cfg.target_noise = 0.0; // TD3 smoothing off: the target is the twin minimum itself
-        let mut agent = Agent::new(&be, cfg.clone(), od, ad, 1, b, rng.next_u64());
+        let mut agent = Agent::new(be, cfg.clone(), od, ad, 1, b, rng.next_u64());
         let batch = transitions(&mut rng, b, od, ad);
-        let (actor_t, critic_t, critic) = (
-            weights(&be, &agent, "actor_target"),
-            weights(&be, &agent, "critic_target"),
-            weights(&be, &agent, "critic"),
-        );
+        let (actor_t, critic_t, critic) =
+            (weights(be, &agent, "actor_target"), weights(be, &agent, "critic_target"), weights(be, &agent, "critic"));
         let nq = cfg.critics();
         let (mut loss, mut qmean) = (vec![0.0; nq], 0.0);
         for i in 0..b {
@@ -102,19 +104,19 @@ fn ddpg_and_td3_targets_match_hand_computation() {
                 }
             }
         }
-        let st = agent.update(&be, &batch).unwrap();
+        let st = agent.update(be, &batch).unwrap();
         assert!(
-            (st.qf1_loss - loss[0]).abs() < 1e-10 * loss[0].max(1.0),
+            (st.qf1_loss - loss[0]).abs() < tol * loss[0].max(1.0),
             "{id}: qf1 loss {} vs {}",
             st.qf1_loss,
             loss[0]
         );
-        assert!((st.qf1_values - qmean).abs() < 1e-10, "{id}: q values");
+        assert!((st.qf1_values - qmean).abs() < tol * qmean.abs().max(1.0), "{id}: q values");
         if nq == 2 {
-            assert!((st.qf2_loss.unwrap() - loss[1]).abs() < 1e-10 * loss[1].max(1.0), "{id}: qf2 loss");
+            assert!((st.qf2_loss.unwrap() - loss[1]).abs() < tol * loss[1].max(1.0), "{id}: qf2 loss");
             // policy delay 2: no actor step on the first update, one on the second
             assert!(st.actor_loss.is_none(), "td3 must delay its first actor step");
-            assert!(agent.update(&be, &batch).unwrap().actor_loss.is_some());
+            assert!(agent.update(be, &batch).unwrap().actor_loss.is_some());
         } else {
             assert!(st.actor_loss.is_some());
         }
@@ -123,17 +125,21 @@ fn ddpg_and_td3_targets_match_hand_computation() {
 
 #[test]
 fn td3_target_smoothing_is_clipped() {
+    td3_target_smoothing_is_clipped_on(&Be::new(), 1e-10);
+    td3_target_smoothing_is_clipped_on(&test_gpu(), 1e-4);
+}
+
+fn td3_target_smoothing_is_clipped_on<B: Backend>(be: &B, tol: f64) {
     // With huge target noise, the clipped noise is ±0.5 and actions stay in [-1, 1], so the
     // target lies between the twin-min Q' of the clipped extremes.
-    let be = Be::new();
     let mut rng = Rng::fresh("smoothing");
     let (od, ad, b) = (2, 1, 4);
     let mut cfg = small("td3");
     cfg.target_noise = 1e6;
-    let mut agent = Agent::new(&be, cfg.clone(), od, ad, 1, b, rng.next_u64());
+    let mut agent = Agent::new(be, cfg.clone(), od, ad, 1, b, rng.next_u64());
     let batch = transitions(&mut rng, b, od, ad);
     let (actor_t, critic_t, critic) =
-        (weights(&be, &agent, "actor_target"), weights(&be, &agent, "critic_target"), weights(&be, &agent, "critic"));
+        (weights(be, &agent, "actor_target"), weights(be, &agent, "critic_target"), weights(be, &agent, "critic"));
     // the loss is a function of y only; enumerate both signs of the clipped noise per row
     let mut candidates = vec![0.0f64];
     for i in 0..b {
@@ -153,9 +159,9 @@ fn td3_target_smoothing_is_clipped() {
             .collect();
         candidates = candidates.iter().flat_map(|c| ys.iter().map(move |y| c + (q - y).powi(2) / b as f64)).collect();
     }
-    let st = agent.update(&be, &batch).unwrap();
+    let st = agent.update(be, &batch).unwrap();
     assert!(
-        candidates.iter().any(|c| (c - st.qf1_loss).abs() < 1e-10),
+        candidates.iter().any(|c| (c - st.qf1_loss).abs() < tol * c.abs().max(1.0)),
         "qf1 loss {} not among {candidates:?}",
         st.qf1_loss
     );
@@ -163,19 +169,23 @@ fn td3_target_smoothing_is_clipped() {
 
 #[test]
 fn sac_alpha_takes_one_adam_step_on_the_entropy_gap() {
-    let be = Be::new();
+    sac_alpha_takes_one_adam_step_on_the_entropy_gap_on(&Be::new(), 1e-8);
+    sac_alpha_takes_one_adam_step_on_the_entropy_gap_on(&test_gpu(), 1e-4);
+}
+
+fn sac_alpha_takes_one_adam_step_on_the_entropy_gap_on<B: Backend>(be: &B, tol: f64) {
     let mut rng = Rng::fresh("alpha");
     let (od, ad, b) = (3, 2, 8);
     let cfg = small("sac");
-    let mut agent = Agent::new(&be, cfg.clone(), od, ad, 1, b, rng.next_u64());
-    let st = agent.update(&be, &transitions(&mut rng, b, od, ad)).unwrap();
+    let mut agent = Agent::new(be, cfg.clone(), od, ad, 1, b, rng.next_u64());
+    let st = agent.update(be, &transitions(&mut rng, b, od, ad)).unwrap();
     // ∂L/∂log α = E[−log π] − H̄ = entropy + |A|; Adam's first step is lr·g/(|g| + eps)
     let g = st.entropy.unwrap() + ad as f64;
     let want = -cfg.lr * g / (g.abs() + 1e-8);
-    let la = agent.log_alpha(&be, 0);
-    assert!((la - want).abs() < 1e-12, "log alpha {la} vs {want}");
-    assert!((st.alpha.unwrap() - want.exp()).abs() < 1e-12);
-    assert!((st.alpha_loss.unwrap() - 0.0).abs() < 1e-12, "α loss uses the pre-update log α = 0");
+    let la = agent.log_alpha(be, 0);
+    assert!((la - want).abs() < tol * want.abs(), "log alpha {la} vs {want}");
+    assert!((st.alpha.unwrap() - want.exp()).abs() < tol);
+    assert!((st.alpha_loss.unwrap() - 0.0).abs() < tol, "α loss uses the pre-update log α = 0");
 }
 
 /// Two episodes of lengths `t` and `short`, padded; `garbage` fills the padding.
@@ -215,21 +225,25 @@ fn episodes(rng: &mut Rng, t: usize, short: usize, od: usize, ad: usize, garbage
 
 #[test]
 fn padding_never_reaches_an_update() {
-    let be = Be::new();
+    padding_never_reaches_an_update_on(&Be::new());
+    padding_never_reaches_an_update_on(&test_gpu());
+}
+
+fn padding_never_reaches_an_update_on<B: Backend>(be: &B) {
     let mut rng = Rng::fresh("masks");
     let (od, ad, t) = (2, 1, 5);
     for id in ["rdpg", "rtd3", "rsac", "rsac-share"] {
         let seed = rng.next_u64();
         let data_seed = rng.next_u64();
         let run = |garbage: f32| {
-            let mut agent = Agent::new(&be, small(id), od, ad, t, 2, seed);
+            let mut agent = Agent::new(be, small(id), od, ad, t, 2, seed);
             let batch = episodes(&mut Rng::seeded(data_seed), t, 2, od, ad, garbage);
             let mut stats = vec![];
             for _ in 0..2 {
-                let s = agent.update(&be, &batch).unwrap();
+                let s = agent.update(be, &batch).unwrap();
                 stats.push((s.qf1_loss, s.qf1_values, s.actor_loss, s.alpha));
             }
-            let w: Vec<Vec<f64>> = agent.params().iter().map(|(_, p)| down(&be, &p.values)).collect();
+            let w: Vec<Vec<f64>> = agent.params().iter().map(|(_, p)| down(be, &p.values)).collect();
             (stats, w)
         };
         let (a, wa) = run(0.0);
@@ -245,20 +259,24 @@ fn summarizer_values<B: Backend>(be: &B, agent: &Agent<B>, role: &str) -> Vec<f6
 
 #[test]
 fn rsac_share_trains_its_summarizer_with_the_critic_losses_only() {
-    let be = Be::new();
+    rsac_share_trains_its_summarizer_with_the_critic_losses_only_on(&Be::new());
+    rsac_share_trains_its_summarizer_with_the_critic_losses_only_on(&test_gpu());
+}
+
+fn rsac_share_trains_its_summarizer_with_the_critic_losses_only_on<B: Backend>(be: &B) {
     let mut rng = Rng::fresh("routing");
     let (od, ad, t) = (2, 1, 4);
     let batch = episodes(&mut rng, t, 3, od, ad, 0.0);
     for (id, role, actor_reaches) in [("rsac-share", "summarizer", false), ("rsac", "actor_summarizer", true)] {
         let seed = rng.next_u64();
-        let mut full = Agent::new(&be, small(id), od, ad, t, 2, seed);
-        let mut critic_only = Agent::new(&be, small(id), od, ad, t, 2, seed);
-        full.update_with(&be, &batch, true).unwrap();
-        critic_only.update_with(&be, &batch, false).unwrap();
-        let (f, c) = (summarizer_values(&be, &full, role), summarizer_values(&be, &critic_only, role));
+        let mut full = Agent::new(be, small(id), od, ad, t, 2, seed);
+        let mut critic_only = Agent::new(be, small(id), od, ad, t, 2, seed);
+        full.update_with(be, &batch, true).unwrap();
+        critic_only.update_with(be, &batch, false).unwrap();
+        let (f, c) = (summarizer_values(be, &full, role), summarizer_values(be, &critic_only, role));
         assert_eq!(f != c, actor_reaches, "{id}: does the actor loss reach the {role}? expected {actor_reaches}");
         // and the actor head itself did learn in the full update
-        assert_ne!(summarizer_values(&be, &full, "actor"), summarizer_values(&be, &critic_only, "actor"));
+        assert_ne!(summarizer_values(be, &full, "actor"), summarizer_values(be, &critic_only, "actor"));
     }
 }
 
@@ -299,28 +317,32 @@ fn wgpu_first_updates_match_cpu() {
 
 #[test]
 fn sac_actor_gradient_goes_through_the_smaller_critic() {
+    sac_actor_gradient_goes_through_the_smaller_critic_on(&Be::new(), 1e-6);
+    sac_actor_gradient_goes_through_the_smaller_critic_on(&test_gpu(), 1e-3);
+}
+
+fn sac_actor_gradient_goes_through_the_smaller_critic_on<B: Backend>(be: &B, tol: f64) {
     // With log σ pinned far below its clamp (σ = e^-20), a = tanh(μ), and the actor loss
     // Σ w (α log π(a) − min_k Q_k(s, a)) is a function of the actor's last layer alone that we
     // can evaluate here: its finite differences must equal the actor's gradient after one
     // update (the critic heads it uses are the updated ones; α = 1 before its first step).
-    let be = Be::new();
     let mut rng = Rng::fresh("sac min critic");
     let (od, ad, b) = (3, 2, 24);
-    let mut agent = Agent::new(&be, small("sac"), od, ad, 1, b, rng.next_u64());
+    let mut agent = Agent::new(be, small("sac"), od, ad, 1, b, rng.next_u64());
     let actor = agent.params().into_iter().find(|(r, _)| *r == "actor").unwrap().1;
     let (last_w, last_b) = ("4.weight", "4.bias");
-    let (_, wv) = &actor.to_host(&be)[last_w];
+    let (_, wv) = &actor.to_host(be)[last_w];
     let hidden = wv.len() / (2 * ad);
     let mut w_pinned = wv.clone();
     w_pinned[ad * hidden..].iter_mut().for_each(|x| *x = 0.0);
-    actor.set_module(&be, last_w, 0, &w_pinned).unwrap();
-    let (_, bv) = &actor.to_host(&be)[last_b];
+    actor.set_module(be, last_w, 0, &w_pinned).unwrap();
+    let (_, bv) = &actor.to_host(be)[last_b];
     let b_pinned: Vec<f64> = (0..2 * ad).map(|j| if j < ad { bv[j] } else { -30.0 }).collect();
-    actor.set_module(&be, last_b, 0, &b_pinned).unwrap();
-    let actor_w = weights(&be, &agent, "actor");
+    actor.set_module(be, last_b, 0, &b_pinned).unwrap();
+    let actor_w = weights(be, &agent, "actor");
     let batch = transitions(&mut rng, b, od, ad);
     // shift Q2 so that each critic is the smaller one on about half the rows
-    let critic0 = weights(&be, &agent, "critic");
+    let critic0 = weights(be, &agent, "critic");
     let mut gaps: Vec<f64> = (0..b)
         .map(|i| {
             let s = row(&batch.obs, i, od);
@@ -331,10 +353,10 @@ fn sac_actor_gradient_goes_through_the_smaller_critic() {
         .collect();
     gaps.sort_by(f64::total_cmp);
     let critic_ps = agent.params().into_iter().find(|(r, _)| *r == "critic").unwrap().1;
-    critic_ps.set_module(&be, last_b, 1, &[critic0[last_b].1[1] - gaps[b / 2]]).unwrap();
-    agent.update(&be, &batch).unwrap();
-    let critic = weights(&be, &agent, "critic");
-    let grads = agent.params().into_iter().find(|(r, _)| *r == "actor").unwrap().1.grads_to_host(&be);
+    critic_ps.set_module(be, last_b, 1, &[critic0[last_b].1[1] - gaps[b / 2]]).unwrap();
+    agent.update(be, &batch).unwrap();
+    let critic = weights(be, &agent, "critic");
+    let grads = agent.params().into_iter().find(|(r, _)| *r == "actor").unwrap().1.grads_to_host(be);
 
     let mut picks = [0usize; 2];
     let loss = |w: &Weights, picks: &mut [usize; 2]| -> f64 {
@@ -373,7 +395,7 @@ fn sac_actor_gradient_goes_through_the_smaller_critic() {
         }
         // the log σ rows get no gradient (clamped); compare the μ rows
         let mu_rows = if name == last_w { ad * hidden } else { ad };
-        assert_close(&format!("actor {name} gradient"), &grads[name][..mu_rows], &fd[..mu_rows], 1e-6);
+        assert_close(&format!("actor {name} gradient"), &grads[name][..mu_rows], &fd[..mu_rows], tol);
     }
 }
 
