@@ -93,26 +93,19 @@ fn wg_sum(lid: u32, v: vec4<f32>) -> vec4<f32> {
     return r;
 }
 
-// Statistic j of the row at `base` of W1 (critic_loss, actor_loss) or W2 (alpha_step).
-fn add_stat1(base: u32, j: u32, v: f32) {
+// Statistic j of the row at `base` of the statistics, which every entry binds as W1.
+fn add_stat(base: u32, j: u32, v: f32) {
     if (is_finite(v)) {
         W1[base + 2u * j] = W1[base + 2u * j] + v;
         W1[base + 2u * j + 1u] = W1[base + 2u * j + 1u] + 1.0;
     }
 }
 
-fn flag1(base: u32, what: u32, v: f32) {
+fn flag(base: u32, what: u32, v: f32) {
     if (!is_finite(v) && W1[base + ST_DIVERGED_AT] == 0.0) {
         W1[base + ST_DIVERGED_AT] = f32(p.update);
         W1[base + ST_DIVERGED_AT + 1u] = f32(what);
         W1[base + ST_DIVERGED_AT + 2u] = v;
-    }
-}
-
-fn add_stat2(base: u32, j: u32, v: f32) {
-    if (is_finite(v)) {
-        W2[base + 2u * j] = W2[base + 2u * j] + v;
-        W2[base + 2u * j + 1u] = W2[base + 2u * j + 1u] + 1.0;
     }
 }
 
@@ -223,18 +216,18 @@ fn critic_loss(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(workgroup
         return;
     }
     let base = p.o4 + s * ST_WIDTH;
-    add_stat1(base, ST_Q1, a.x);
-    add_stat1(base, ST_LOSS1, a.z);
+    add_stat(base, ST_Q1, a.x);
+    add_stat(base, ST_LOSS1, a.z);
     if (k2) {
-        add_stat1(base, ST_Q2, a.y);
-        add_stat1(base, ST_LOSS1 + 1u, a.w);
+        add_stat(base, ST_Q2, a.y);
+        add_stat(base, ST_LOSS1 + 1u, a.w);
         if (b.z >= 2.0 && c.y > 0.0 && c.z > 0.0) {
-            add_stat1(base, ST_CORR, c.x / sqrt(c.y * c.z));
+            add_stat(base, ST_CORR, c.x / sqrt(c.y * c.z));
         }
     }
-    flag1(base, 1u, a.z);
+    flag(base, 1u, a.z);
     if (k2) {
-        flag1(base, 2u, a.w);
+        flag(base, 2u, a.w);
     }
 }
 
@@ -278,10 +271,10 @@ fn actor_loss(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(workgroup_
     var loss = -acc.x;
     if (has_logp) {
         loss = loss + exp(R2[p.o2 + s]) * acc.y;
-        add_stat1(base, ST_ENTROPY, -acc.y);
+        add_stat(base, ST_ENTROPY, -acc.y);
     }
-    add_stat1(base, ST_ACTOR, loss);
-    flag1(base, 3u, loss);
+    add_stat(base, ST_ACTOR, loss);
+    flag(base, 3u, loss);
 }
 
 // R0 dxa [S·K, n, A]; SAC (flags & 1): R1 head [S, n, 2A], R2 eps, R3 a [S, n, A],
@@ -319,8 +312,8 @@ fn actor_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     W0[p.o6 + r * 2u * ad + ad + d] = dls;
 }
 
-// R0 logp [S, n], R1 w_alpha [S, n]; W0 log_alpha [S], W1 alpha_opt [S, 3] (m, v, steps),
-// W2 stats. f0 = lr, f1 = target entropy, flags & 1: take the Adam step. Grid [S].
+// R0 logp [S, n], R1 w_alpha [S, n]; W0 log_alpha [S], W1 stats, W2 alpha_opt [S, 3]
+// (m, v, steps). o0..o4: logp, w_alpha, log_alpha, alpha_opt, stats. f0 = lr, f1 = target entropy, flags & 1: take the Adam step. Grid [S].
 @compute @workgroup_size(WG, 1, 1)
 fn alpha_step(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let lid = lid3.x;
@@ -338,19 +331,19 @@ fn alpha_step(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(workgroup_
     let g = acc.x;
     var la = W0[p.o2 + s];
     let base = p.o4 + s * ST_WIDTH;
-    add_stat2(base, ST_ALPHA_LOSS, la * g);
+    add_stat(base, ST_ALPHA_LOSS, la * g);
     if ((p.flags & 1u) != 0u) {
         let o = p.o3 + 3u * s;
-        let k = W1[o + 2u] + 1.0;
-        let m = 0.9 * W1[o] + 0.1 * g;
-        let v = 0.999 * W1[o + 1u] + 0.001 * g * g;
-        W1[o] = m;
-        W1[o + 1u] = v;
-        W1[o + 2u] = k;
+        let k = W2[o + 2u] + 1.0;
+        let m = 0.9 * W2[o] + 0.1 * g;
+        let v = 0.999 * W2[o + 1u] + 0.001 * g * g;
+        W2[o] = m;
+        W2[o + 1u] = v;
+        W2[o + 2u] = k;
         let mh = m / (1.0 - pow(0.9, k));
         let vh = v / (1.0 - pow(0.999, k));
         la = la - p.f0 * mh / (sqrt(vh) + 1e-8);
         W0[p.o2 + s] = la;
     }
-    add_stat2(base, ST_ALPHA, exp(la));
+    add_stat(base, ST_ALPHA, exp(la));
 }

@@ -50,7 +50,6 @@ fn run<B: Backend>(be: &B, c: Case, adam_grads: Option<&[f64]>) -> Vec<Vec<f64>>
             &g.iter().map(|&x| <B::Elem as rocp_gpu::backend::Scalar>::from_f64(x)).collect::<Vec<_>>(),
         );
     }
-    let scratch = be.zeros(&[1]);
     ps.adam(be, 1e-2, None);
     vec![o, grads, down(be, &dx), down(be, &ps.values)]
 }

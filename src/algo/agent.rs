@@ -455,11 +455,6 @@ impl<B: Backend> Agent<B> {
         }
     }
 
-    /// Seed `s`'s temperature.
-    pub fn alpha(&self, be: &B, s: usize) -> f64 {
-        self.log_alpha(be, s).exp()
-    }
-
     /// Seed `s`'s log temperature (a read from the device).
     pub fn log_alpha(&self, be: &B, s: usize) -> f64 {
         host(be, &self.log_alpha.sub(s, &[1]))[0]

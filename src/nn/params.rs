@@ -140,11 +140,6 @@ impl<B: Backend> Params<B> {
         be.fill(&self.grads, 0.0);
     }
     /// One Adam step on all parameters (PyTorch defaults: betas 0.9/0.999, eps 1e-8), with
-    /// optional gradient-norm clipping on the device first: one norm per group when the set
-    /// holds `groups` seeds' networks (every entry's modules split into equal groups), so each
-    /// seed is clipped as its one-seed run would be. `scratch` holds
-    /// [`Params::clip_scratch`] values.
-    /// One Adam step on all parameters (PyTorch defaults: betas 0.9/0.999, eps 1e-8), with
     /// optional gradient-norm clipping on the device first (see [`Clip`]).
     pub fn adam(&mut self, be: &B, lr: f32, clip: Option<&Clip<B>>) {
         if let Some(c) = clip {

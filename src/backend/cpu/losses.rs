@@ -267,8 +267,8 @@ pub(super) fn actor_grad<T: Scalar>(
     let mut out = vec![0.0; sh.seeds * n * 2 * ad];
     // through a = tanh(u), u = μ + σ ε and log π(a): ∂logπ/∂u = 2a, ∂logπ/∂logσ (fixed u) = −1,
     // ∂u/∂logσ = σ ε
-    for s in 0..sh.seeds {
-        let al = la[s].exp();
+    for (s, la) in la.iter().enumerate() {
+        let al = la.exp();
         for i in s * n..(s + 1) * n {
             for d in 0..ad {
                 let ai = a[i * ad + d];

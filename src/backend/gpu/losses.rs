@@ -192,5 +192,5 @@ pub(super) fn alpha_step(
     p.f[0] = step.lr as f32;
     p.f[1] = step.target_entropy as f32;
     let reads = [Some(logp), Some(w_alpha), None, None, None, None];
-    launch(be, op, reads, [Some(log_alpha), Some(alpha_opt), Some(stats)], &p, per_seed(sh));
+    launch(be, op, reads, [Some(log_alpha), Some(stats), Some(alpha_opt)], &p, per_seed(sh));
 }
