@@ -2,11 +2,12 @@
 # Install what building and testing rocp-gpu needs on Debian/Ubuntu, only the packages that are
 # missing: a C compiler and libc headers (the linker, and the bundled zstd/lz4 of the MCAP
 # crate), CA certificates (cargo fetching crates), Mesa's Vulkan drivers with lavapipe (the
-# software adapter the GPU tests run on when there is no GPU) and the Vulkan loader.
+# software adapter the GPU tests run on when there is no GPU), the Vulkan loader, and procps
+# (`kill`, with which tests/seeds.rs sends SIGTERM).
 # Runs apt-get directly as root, through sudo otherwise. Rust itself: https://rustup.rs
 set -eu
 
-pkgs="gcc libc6-dev ca-certificates mesa-vulkan-drivers libvulkan1"
+pkgs="gcc libc6-dev ca-certificates mesa-vulkan-drivers libvulkan1 procps"
 
 need=""
 for pkg in $pkgs; do
