@@ -184,7 +184,7 @@ enum BenchWhat {
         /// Also time N seeds batched in one agent against one seed (side by side)
         #[arg(long, default_value_t = 1)]
         seeds: usize,
-        /// Network sizes: paper (LSTM 2x256, MLPs 256x256) or small (LSTM 1x32, MLPs 64x64)
+        /// Network sizes: paper (LSTM 2x256, MLPs 256x256), small (the CI learning test's: LSTM 1x32, MLPs 64x64) or fidelity (configs/fidelity: LSTM 1x64, MLPs 128x128)
         #[arg(long, default_value = "paper")]
         size: String,
         /// CPU backend thread counts to time (default: 1 and every core).
@@ -196,6 +196,9 @@ enum BenchWhat {
         /// Do not time PyTorch.
         #[arg(long)]
         no_torch: bool,
+        /// Episode lengths T to time the recurrent agents at (default: 200, and 50 for RSAC).
+        #[arg(long, value_delimiter = ',')]
+        lengths: Vec<usize>,
     },
     /// Acting: one action of the paper's RSAC and SAC actors and one refresh of the acting copy,
     /// training on each backend, with the actor there or on the CPU (what `acting_device = auto`
@@ -453,11 +456,21 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     bench::rnn::table(&bench::rnn::run(samples.max(1), &cells, cpu_only, &modules, &threads, torch)?)
                 );
             }
-            BenchWhat::Update { samples, algos, software, no_cpu, seeds, size, threads, torch, no_torch } => {
+            BenchWhat::Update { samples, algos, software, no_cpu, seeds, size, threads, torch, no_torch, lengths } => {
                 let size: bench::update::Size = size.parse()?;
                 let torch = bench::torch::Torch::start(&bench::torch::Choice::new(torch, no_torch))?;
                 let threads = bench::torch::thread_counts(&threads);
-                let rep = bench::update::run(samples.max(1), &algos, software, !no_cpu, size, seeds, &threads, torch)?;
+                let rep = bench::update::run(
+                    samples.max(1),
+                    &algos,
+                    &lengths,
+                    software,
+                    !no_cpu,
+                    size,
+                    seeds,
+                    &threads,
+                    torch,
+                )?;
                 print!("{}", bench::update::table(&rep, size));
             }
             BenchWhat::Act { samples } => print!("{}", bench::act::table(&bench::act::run(samples.max(1))?)),

@@ -64,6 +64,8 @@ pub enum Size {
     Paper,
     /// The CI learning test's: LSTM 1x32, MLPs 64x64.
     Small,
+    /// The fidelity runs' (configs/fidelity): LSTM 1x64, MLPs 128x128.
+    Fidelity,
 }
 
 impl std::str::FromStr for Size {
@@ -72,7 +74,8 @@ impl std::str::FromStr for Size {
         match s {
             "paper" => Ok(Size::Paper),
             "small" => Ok(Size::Small),
-            o => anyhow::bail!("unknown size '{o}'; valid: paper, small"),
+            "fidelity" => Ok(Size::Fidelity),
+            o => anyhow::bail!("unknown size '{o}'; valid: paper, small, fidelity"),
         }
     }
 }
@@ -99,8 +102,10 @@ fn batch(t: usize, b: usize, od: usize, ad: usize, seed: u64) -> Batch {
 /// in one cycle (TD3: `policy_delay`, one with the actor's step).
 fn setup<B: Backend>(be: &B, algo: &str, t: usize, size: Size, seeds: usize) -> Result<(Agent<B>, Vec<Batch>, u64)> {
     let mut cfg = AgentConfig::paper(algo)?;
-    if size == Size::Small {
-        (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 32, vec![64, 64]);
+    match size {
+        Size::Paper => {}
+        Size::Small => (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 32, vec![64, 64]),
+        Size::Fidelity => (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 64, vec![128, 128]),
     }
     let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 };
     let (od, ad) = (3, 1);
@@ -183,6 +188,7 @@ pub struct Report {
 pub fn run(
     samples: usize,
     algos: &[String],
+    lengths: &[usize],
     software: bool,
     cpu: bool,
     size: Size,
@@ -193,9 +199,18 @@ pub fn run(
     let load0 = super::load_average();
     let list: Vec<String> =
         if algos.is_empty() { ALGOS.iter().map(|s| s.to_string()).collect() } else { algos.to_vec() };
-    let mut cases: Vec<(String, usize)> = list.iter().map(|a| (a.clone(), 200)).collect();
-    if list.iter().any(|a| a == "rsac") {
-        cases.push(("rsac".into(), 50));
+    let mut cases: Vec<(String, usize)> = Vec::new();
+    if lengths.is_empty() {
+        cases.extend(list.iter().map(|a| (a.clone(), 200)));
+        if list.iter().any(|a| a == "rsac") {
+            cases.push(("rsac".into(), 50));
+        }
+    } else {
+        // MLP agents train on transitions: one row each, whatever T
+        for a in &list {
+            let recurrent = AgentConfig::paper(a)?.recurrent();
+            cases.extend(if recurrent { lengths.to_vec() } else { vec![200] }.into_iter().map(|t| (a.clone(), t)));
+        }
     }
     let gpus: Vec<GpuBackend> = device::adapters()
         .iter()
@@ -205,7 +220,11 @@ pub fn run(
     let mut rows = Vec::new();
     let cpu_be = CpuBackend::<f32>::new();
     let seeds = seeds.max(1);
-    let size_name = if size == Size::Paper { "paper" } else { "small" };
+    let size_name = match size {
+        Size::Paper => "paper",
+        Size::Small => "small",
+        Size::Fidelity => "fidelity",
+    };
     let mut flip = false;
     for (algo, t) in cases {
         if cpu {
@@ -287,6 +306,7 @@ pub fn table(rep: &Report, size: Size) -> String {
     let nets = match size {
         Size::Paper => "LSTM 2x256, MLP 256x256",
         Size::Small => "LSTM 1x32, MLP 64x64",
+        Size::Fidelity => "LSTM 1x64, MLP 128x128",
     };
     let mut s = format!(
         "B=10 episodes x T steps (MLP agents: 100 transitions), {nets}; medians. Machine: {}; load average {:.1} before, {:.1} after\n",

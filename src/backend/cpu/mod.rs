@@ -223,6 +223,24 @@ fn epilogue_rows<T: Scalar>(c: &mut [T], n: usize, bias: Option<&[T]>, act: Act)
     }
 }
 
+/// `os[i] = f(xs[i], ys[i])`, on rayon's threads in fixed chunks when large.
+#[inline(always)]
+fn zip_map<T: Scalar>(os: &mut [T], xs: &[T], ys: &[T], f: impl Fn(T, T) -> T + Sync) {
+    let run = |os: &mut [T], xs: &[T], ys: &[T]| {
+        for ((o, &x), &y) in os.iter_mut().zip(xs).zip(ys) {
+            *o = f(x, y);
+        }
+    };
+    if os.len() >= ELEMENTWISE_PAR {
+        os.par_chunks_mut(ELEMENTWISE_CHUNK)
+            .zip(xs.par_chunks(ELEMENTWISE_CHUNK))
+            .zip(ys.par_chunks(ELEMENTWISE_CHUNK))
+            .for_each(|((o, x), y)| run(o, x, y));
+    } else {
+        run(os, xs, ys);
+    }
+}
+
 impl<T: Scalar> Backend for CpuBackend<T> {
     type Elem = T;
     type Tensor = CpuTensor<T>;
@@ -359,12 +377,14 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let (ad, bd) = (a.r(), b.r());
         let mut od = out.w();
         let (xs, ys, os) = (&ad[a.range()], &bd[b.range()], &mut od[out.range()]);
-        let f: fn(T, T) -> T = match op {
-            Binary::Add => |a, b| a + b,
-            Binary::Sub => |a, b| a - b,
-            Binary::Mul => |a, b| a * b,
+        // One monomorphized loop per op (a `fn` pointer here costs an indirect call per element
+        // and blocks vectorisation: a quarter of a small-network update once).
+        match op {
+            Binary::Add => zip_map(os, xs, ys, |a, b| a + b),
+            Binary::Sub => zip_map(os, xs, ys, |a, b| a - b),
+            Binary::Mul => zip_map(os, xs, ys, |a, b| a * b),
             // NaN must not vanish: a NaN y passes through, and `dy · 0` keeps a NaN dy visible.
-            Binary::ReluGrad => |dy, y| {
+            Binary::ReluGrad => zip_map(os, xs, ys, |dy, y| {
                 if y > T::ZERO {
                     dy
                 } else if y.is_nan() {
@@ -372,22 +392,9 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 } else {
                     dy * T::ZERO
                 }
-            },
-            Binary::TanhGrad => |dy, y| dy * (T::ONE - y * y),
-            Binary::SigmoidGrad => |dy, y| dy * y * (T::ONE - y),
-        };
-        let run = |os: &mut [T], xs: &[T], ys: &[T]| {
-            for ((o, &x), &y) in os.iter_mut().zip(xs).zip(ys) {
-                *o = f(x, y);
-            }
-        };
-        if os.len() >= ELEMENTWISE_PAR {
-            os.par_chunks_mut(ELEMENTWISE_CHUNK)
-                .zip(xs.par_chunks(ELEMENTWISE_CHUNK))
-                .zip(ys.par_chunks(ELEMENTWISE_CHUNK))
-                .for_each(|((o, x), y)| run(o, x, y));
-        } else {
-            run(os, xs, ys);
+            }),
+            Binary::TanhGrad => zip_map(os, xs, ys, |dy, y| dy * (T::ONE - y * y)),
+            Binary::SigmoidGrad => zip_map(os, xs, ys, |dy, y| dy * y * (T::ONE - y)),
         }
     }
 
