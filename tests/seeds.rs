@@ -1,5 +1,6 @@
-//! Several seeds in one run (`train --seeds`): on the CPU backend seed s of a batched run writes
-//! exactly what the one-seed run `--seed s` writes (every metrics message but the timings, every
+//! Several seeds in one run (`train --seeds`): on the CPU backend seed s of a batched run (in
+//! both seed layouts: one batched agent, one agent per seed) writes exactly what the one-seed
+//! run `--seed s` writes (every metrics message but the timings, every
 //! checkpoint tensor); a batched run killed mid-episode and resumed equals the uninterrupted
 //! one; SIGTERM stops cleanly (status 75) and resumes exactly; a diverging seed stops while the
 //! others finish; every agent and cell runs batched.
@@ -100,25 +101,39 @@ fn assert_same_checkpoints(a: &Path, b: &Path, what: &str) {
     }
 }
 
+/// A config.toml's text without its `seed_layout` line (a speed setting).
+fn config_text(dir: &Path) -> String {
+    let t = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    t.lines().filter(|l| !l.starts_with("seed_layout")).collect::<Vec<_>>().join("\n")
+}
+
+/// Seeds 4, 1, 7 in one run, in both layouts (one batched agent; one agent per seed side by
+/// side), against the three one-seed runs.
 fn batched_equals_single(algo: &str, env: &str) {
-    let b = tmp(&format!("{algo}-batched"));
-    let o = run(&args(algo, env, 700, "4,1,7", &b), &[]);
-    assert!(o.status.success(), "{algo}: {}", String::from_utf8_lossy(&o.stderr));
+    let layouts = ["batched", "per-seed"];
+    let dirs: Vec<PathBuf> = layouts.iter().map(|l| tmp(&format!("{algo}-{l}"))).collect();
+    for (l, d) in layouts.iter().zip(&dirs) {
+        let mut a = args(algo, env, 700, "4,1,7", d);
+        a.extend(["--set".into(), format!("seed_layout=\"{l}\"")]);
+        let o = run(&a, &[]);
+        assert!(o.status.success(), "{algo} {l}: {}", String::from_utf8_lossy(&o.stderr));
+    }
     for seed in [4, 1, 7] {
         let one = tmp(&format!("{algo}-single-{seed}"));
         let o = run(&args(algo, env, 700, &seed.to_string(), &one), &[]);
         assert!(o.status.success(), "{algo}: {}", String::from_utf8_lossy(&o.stderr));
-        let batched = b.join(format!("seed-{seed}"));
-        assert_same_content(&one, &batched, &format!("{algo} seed {seed}"));
-        assert_same_checkpoints(&one, &batched, &format!("{algo} seed {seed}"));
-        assert_eq!(
-            std::fs::read_to_string(one.join("config.toml")).unwrap(),
-            std::fs::read_to_string(batched.join("config.toml")).unwrap(),
-            "each seed's config is the one-seed config"
-        );
+        for (l, d) in layouts.iter().zip(&dirs) {
+            let batched = d.join(format!("seed-{seed}"));
+            let what = format!("{algo} seed {seed} ({l})");
+            assert_same_content(&one, &batched, &what);
+            assert_same_checkpoints(&one, &batched, &what);
+            assert_eq!(config_text(&one), config_text(&batched), "{what}: each seed's config is the one-seed config");
+        }
         let _ = std::fs::remove_dir_all(one);
     }
-    let _ = std::fs::remove_dir_all(b);
+    for d in dirs {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }
 
 #[test]

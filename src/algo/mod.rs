@@ -12,9 +12,11 @@
 
 pub mod acting;
 pub mod agent;
+pub mod seeds;
 
 pub use acting::{Acting, ActingDevice};
 pub use agent::Agent;
+pub use seeds::{Layout, Learners};
 
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};

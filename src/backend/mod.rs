@@ -328,10 +328,11 @@ pub trait TensorView: Clone {
 ///
 /// All ops are asynchronous on the GPU (recorded into one command encoder); [`Backend::read`]
 /// is the only synchronisation point besides [`Backend::flush`].
-pub trait Backend {
+/// `Send + Sync`: independent work (the seeds of a CPU run) may share one backend across threads.
+pub trait Backend: Send + Sync {
     /// Host element type: `f32` on the GPU; `f32` or `f64` on the CPU.
     type Elem: Scalar;
-    type Tensor: TensorView;
+    type Tensor: TensorView + Send + Sync;
 
     /// Human-readable description of the executor (printed at start).
     fn describe(&self) -> String;

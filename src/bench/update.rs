@@ -7,7 +7,7 @@
 use anyhow::Result;
 
 use super::median_time;
-use crate::algo::{Agent, AgentConfig, Rule, ALGOS};
+use crate::algo::{AgentConfig, Layout, Learners, Rule, ALGOS};
 use crate::backend::cpu::CpuBackend;
 use crate::backend::device;
 use crate::backend::gpu::GpuBackend;
@@ -100,7 +100,14 @@ fn batch(t: usize, b: usize, od: usize, ad: usize, seed: u64) -> Batch {
 /// critic-only one.
 /// The benchmark's agent (`seeds` seeds batched), one random batch per seed, and the updates
 /// in one cycle (TD3: `policy_delay`, one with the actor's step).
-fn setup<B: Backend>(be: &B, algo: &str, t: usize, size: Size, seeds: usize) -> Result<(Agent<B>, Vec<Batch>, u64)> {
+fn setup<B: Backend>(
+    be: &B,
+    algo: &str,
+    t: usize,
+    size: Size,
+    seeds: usize,
+    layout: Layout,
+) -> Result<(Learners<B>, Vec<Batch>, u64)> {
     let mut cfg = AgentConfig::paper(algo)?;
     match size {
         Size::Paper => {}
@@ -111,13 +118,13 @@ fn setup<B: Backend>(be: &B, algo: &str, t: usize, size: Size, seeds: usize) -> 
     let (od, ad) = (3, 1);
     let (t, b) = if cfg.recurrent() { (t, 10) } else { (1, 100) };
     let agent_seeds: Vec<u64> = (0..seeds as u64).map(|s| s + 1).collect();
-    let agent = Agent::new_seeds(be, cfg, od, ad, t, b, &agent_seeds);
+    let agent = Learners::new(be, layout, cfg, od, ad, t, b, &agent_seeds);
     let bts: Vec<Batch> = (0..seeds as u64).map(|s| batch(t, b, od, ad, 2 + s)).collect();
     Ok((agent, bts, cycle))
 }
 
 /// One cycle of updates (nothing is read back: see [`check_finite`]).
-fn cycle_updates<B: Backend>(be: &B, agent: &mut Agent<B>, bts: &[Batch], cycle: u64) {
+fn cycle_updates<B: Backend>(be: &B, agent: &mut Learners<B>, bts: &[Batch], cycle: u64) {
     let refs: Vec<Option<&Batch>> = bts.iter().map(Some).collect();
     for _ in 0..cycle {
         agent.update_seeds(be, &refs, true);
@@ -125,7 +132,7 @@ fn cycle_updates<B: Backend>(be: &B, agent: &mut Agent<B>, bts: &[Batch], cycle:
 }
 
 /// A divergence during the timed updates is an error (one read of the statistics).
-fn check_finite<B: Backend>(be: &B, agent: &Agent<B>) -> Result<()> {
+fn check_finite<B: Backend>(be: &B, agent: &Learners<B>) -> Result<()> {
     for r in agent.take_stats(be) {
         if let crate::algo::agent::SeedUpdate::Diverged(m) = r {
             anyhow::bail!(m);
@@ -143,9 +150,10 @@ fn time_update<B: Backend>(
     t: usize,
     size: Size,
     seeds: usize,
+    layout: Layout,
     samples: usize,
 ) -> Result<f64> {
-    let (mut agent, bts, cycle) = setup(be, algo, t, size, seeds)?;
+    let (mut agent, bts, cycle) = setup(be, algo, t, size, seeds, layout)?;
     let ms = median_time(|| cycle_updates(be, &mut agent, &bts, cycle), sync, samples, 1.0);
     check_finite(be, &agent)?;
     Ok(ms * 1e3 / cycle as f64)
@@ -153,7 +161,7 @@ fn time_update<B: Backend>(
 
 /// What an update costs on wgpu besides arithmetic (one cycle after a warm-up cycle).
 pub fn count_update(g: &GpuBackend, algo: &str, t: usize, size: Size, seeds: usize) -> Result<Counts> {
-    let (mut agent, bts, cycle) = setup(g, algo, t, size, seeds)?;
+    let (mut agent, bts, cycle) = setup(g, algo, t, size, seeds, Layout::Batched)?;
     cycle_updates(g, &mut agent, &bts, cycle);
     g.sync();
     let (d0, s0, x0) = (g.dispatch_count(), g.submit_count(), g.transfers());
@@ -235,8 +243,9 @@ pub fn run(
                         torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
                     }
                 }
-                let single =
-                    super::torch::with_threads(th, || time_update(&cpu_be, &|| {}, &algo, t, size, 1, samples))??;
+                let single = super::torch::with_threads(th, || {
+                    time_update(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples)
+                })??;
                 if !flip {
                     if let Some(tc) = torch.as_mut() {
                         torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
@@ -254,14 +263,16 @@ pub fn run(
                     single_ms: None,
                     counts: None,
                 });
-                if seeds > 1 {
+                // both seed layouts (`train` picks per-seed on the CPU)
+                for layout in if seeds > 1 { vec![Layout::Batched, Layout::PerSeed] } else { vec![] } {
                     let ms = super::torch::with_threads(th, || {
-                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, samples)
+                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, layout, samples)
                     })??;
+                    let how = if layout == Layout::Batched { "batched" } else { "per seed" };
                     rows.push(Row {
                         algo: algo.clone(),
                         t,
-                        backend: format!("cpu ({})", <f32 as crate::backend::Scalar>::NAME),
+                        backend: format!("cpu ({}), {how}", <f32 as crate::backend::Scalar>::NAME),
                         threads: Some(th),
                         torch_ms: None,
                         seeds,
@@ -276,7 +287,7 @@ pub fn run(
             let name = format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend);
             let mut single = None;
             for n in if seeds > 1 { vec![1, seeds] } else { vec![1] } {
-                let ms = time_update(g, &|| g.sync(), &algo, t, size, n, samples)?;
+                let ms = time_update(g, &|| g.sync(), &algo, t, size, n, Layout::Batched, samples)?;
                 let counts = count_update(g, &algo, t, size, n)?;
                 rows.push(Row {
                     algo: algo.clone(),

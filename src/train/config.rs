@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::algo::{self, ActingDevice, AgentConfig, CellName, Encoder};
+use crate::algo::{self, ActingDevice, AgentConfig, CellName, Encoder, Layout};
 use crate::replay::EpisodeSampling;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -26,6 +26,10 @@ pub struct Config {
     pub device: String,
     /// where actions are computed: auto (the CPU when training on a GPU), train, cpu
     pub acting_device: ActingDevice,
+    /// several seeds: auto (one agent per seed side by side on the CPU, one batched agent on a
+    /// device), batched, per-seed; results are the same, only the speed differs
+    #[serde(default)]
+    pub seed_layout: Layout,
     /// random actions before the first update
     pub warmup_steps: u64,
     /// transitions (MLP agents) or whole episodes (recurrent agents) per update
@@ -83,6 +87,7 @@ impl Config {
             steps: paper_steps(env),
             device: "auto".into(),
             acting_device: ActingDevice::Auto,
+            seed_layout: Layout::Auto,
             warmup_steps: if rec { 10_000 } else { 1_000 },
             batch_size: if rec { 10 } else { 100 },
             buffer_capacity: if rec { 5_000 } else { 1_000_000 },
@@ -359,6 +364,7 @@ fn expected(key: &str) -> &'static str {
         "seed" | "warmup_steps" | "checkpoint_every" => "an integer >= 0",
         "device" => "one of \"auto\", \"gpu\", \"cpu\", \"software\"",
         "acting_device" => "one of \"auto\", \"train\", \"cpu\"",
+        "seed_layout" => "one of \"auto\", \"batched\", \"per-seed\"",
         "episode_sampling" => "one of \"uniform\", \"length\"",
         "cell" => "one of \"lstm\", \"gru\", \"vrnn\"",
         "mlp_hidden" => "a non-empty list of positive integers (e.g. [256, 256])",

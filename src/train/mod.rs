@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 pub use config::Config;
 
 use crate::algo::agent::{SeedUpdate, UpdateStats};
-use crate::algo::{Acting, ActingDevice, Agent};
+use crate::algo::{Acting, ActingDevice, Agent, Learners};
 use crate::backend::Backend;
 use crate::metrics::MetricsWriter;
 use crate::nn::HostRng;
@@ -569,9 +569,10 @@ fn one_seed(o: Outcome) -> Result<Outcome> {
     }
 }
 
-/// Train the seeds `seeds` of `cfg` together in one agent (every network of every seed
-/// batched in the module dimension), each into its own run directory (`dirs`, one per seed) in
-/// the one-seed format. A seed that diverges stops; the others go on.
+/// Train the seeds `seeds` of `cfg` together in lockstep (on a device one agent batches every
+/// seed's networks in the module dimension; on the CPU each seed's agent updates side by side
+/// with the others on the thread pool: `algo::seeds`), each into its own run directory (`dirs`,
+/// one per seed) in the one-seed format. A seed that diverges stops; the others go on.
 pub fn train_seeds<B: Backend>(
     be: &B,
     cfg: &Config,
@@ -583,7 +584,7 @@ pub fn train_seeds<B: Backend>(
     let cfgs: Vec<Config> = seeds.iter().map(|&s| Config { seed: s, seeds: None, ..cfg.clone() }).collect();
     let dirs = dirs.map(|d| d.into_iter().map(Some).collect()).unwrap_or_else(|| vec![None; seeds.len()]);
     anyhow::ensure!(dirs.len() == seeds.len(), "one run directory per seed");
-    let (mut agent, mut runs) = prepare(be, cfgs, dirs)?;
+    let (mut learners, mut runs) = prepare(be, cfgs, dirs)?;
     let names: Vec<String> = runs
         .iter()
         .filter_map(|r| r.dir.as_ref().and_then(|d| d.file_name()).map(|n| n.to_string_lossy().to_string()))
@@ -592,7 +593,7 @@ pub fn train_seeds<B: Backend>(
         r.create_outputs(be, &names)?;
         r.obs = r.env.reset(Some(episode_seed(r.cfg.seed, 0)));
     }
-    run(be, &mut agent, &mut runs, progress)
+    run(be, &mut learners, &mut runs, progress)
 }
 
 /// Duplicates and empty seed lists are errors.
@@ -683,35 +684,56 @@ fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: bool) -> Result<
         .find(|(s, _)| per_seed.iter().all(|v| v.iter().any(|(t, _)| t == s)))
         .map(|(s, _)| *s)
         .ok_or_else(|| anyhow!("{}: its seeds have no checkpoint step in common", live_dirs[0].display()))?;
-    let (mut agent, mut runs) = prepare(be, cfgs, live_dirs.iter().cloned().map(Some).collect())?;
+    let (mut learners, mut runs) = prepare(be, cfgs, live_dirs.iter().cloned().map(Some).collect())?;
     for (s, r) in runs.iter_mut().enumerate() {
         let ckpt = per_seed[s].iter().find(|(t, _)| *t == common).unwrap().1.clone();
-        r.restore(be, &mut agent, s, &ckpt, common)?;
+        let (agent, i) = learners.seed_mut(s);
+        r.restore(be, agent, i, &ckpt, common)?;
     }
-    let mut out = run(be, &mut agent, &mut runs, progress)?;
+    let mut out = run(be, &mut learners, &mut runs, progress)?;
     out.extend(failed);
     Ok(out)
 }
 
-/// The batched agent of `cfgs` (one config per seed) and each seed's state.
-fn prepare<B: Backend>(be: &B, cfgs: Vec<Config>, dirs: Vec<Option<PathBuf>>) -> Result<(Agent<B>, Vec<SeedRun<B>>)> {
+/// The agents of `cfgs` (one config per seed; batched on a device, one per seed on the CPU, see
+/// `algo::seeds`) and each seed's state.
+fn prepare<B: Backend>(
+    be: &B,
+    cfgs: Vec<Config>,
+    dirs: Vec<Option<PathBuf>>,
+) -> Result<(Learners<B>, Vec<SeedRun<B>>)> {
     let acfg = cfgs[0].agent()?;
     let spec = *rocp_envs::spec_of(&cfgs[0].env).map_err(|e| anyhow!("{e}"))?;
     let t_max = if acfg.recurrent() { spec.max_steps } else { 1 };
     let agent_seeds: Vec<u64> = cfgs.iter().map(|c| c.seed.wrapping_mul(0x9E37_79B9).wrapping_add(17)).collect();
-    let agent = Agent::new_seeds(be, acfg, spec.obs_dim, spec.act_dim, t_max, cfgs[0].batch_size, &agent_seeds);
+    let learners = Learners::new(
+        be,
+        cfgs[0].seed_layout,
+        acfg,
+        spec.obs_dim,
+        spec.act_dim,
+        t_max,
+        cfgs[0].batch_size,
+        &agent_seeds,
+    );
     let mut runs = Vec::new();
     for (s, (cfg, dir)) in cfgs.into_iter().zip(dirs).enumerate() {
-        runs.push(SeedRun::new(be, &agent, s, cfg, dir)?);
+        let (agent, i) = learners.seed(s);
+        runs.push(SeedRun::new(be, agent, i, cfg, dir)?);
     }
-    Ok((agent, runs))
+    Ok((learners, runs))
 }
 
 /// The paper's protocol over every seed in lockstep: act, store, update, evaluate, checkpoint.
-fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progress: bool) -> Result<Vec<Outcome>> {
+fn run<B: Backend>(
+    be: &B,
+    learners: &mut Learners<B>,
+    runs: &mut [SeedRun<B>],
+    progress: bool,
+) -> Result<Vec<Outcome>> {
     let cfg = runs[0].cfg.clone();
     let spec = *runs[0].env.spec();
-    let recurrent = agent.cfg.recurrent();
+    let recurrent = learners.cfg().recurrent();
     let mut step = runs[0].ls.step;
     let start = Instant::now() - std::time::Duration::from_secs_f64(runs[0].ls.wall_s);
     let bar = progress_bar(progress, cfg.steps, step);
@@ -724,14 +746,15 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
         // act and store
         let wall = start.elapsed().as_secs_f64();
         for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
-            r.act_and_store(be, agent, s, &spec, wall)?;
+            let (agent, i) = learners.seed_mut(s);
+            r.act_and_store(be, agent, i, &spec, wall)?;
         }
         // one update of every seed
         if step >= cfg.warmup_steps {
             let batches: Vec<Option<Batch>> =
                 runs.iter_mut().map(|r| if r.running() { r.sample() } else { None }).collect();
             let t0 = Instant::now();
-            agent.update_seeds(be, &batches.iter().map(Option::as_ref).collect::<Vec<_>>(), true);
+            learners.update_seeds(be, &batches.iter().map(Option::as_ref).collect::<Vec<_>>(), true);
             let dt = t0.elapsed().as_secs_f64();
             for (r, _) in runs.iter_mut().zip(&batches).filter(|(_, b)| b.is_some()) {
                 r.ls.win_updates += 1;
@@ -741,15 +764,15 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
         if let Some((seed, at)) = fault.filter(|&(_, at)| at == step) {
             if let Some(s) = runs.iter().position(|r| r.cfg.seed == seed) {
                 eprintln!("ROCP_FAULT: poisoning seed {seed}'s critic after step {at}");
-                agent.poison_seed(be, s);
+                learners.poison_seed(be, s);
             }
         }
         // MLP agents act with the current weights; recurrent agents with a copy refreshed at
         // episode ends (the reference's acting copy, fixed within an episode). The refresh
         // follows this step's update, so a checkpoint holds the acting weights.
-        for r in runs.iter_mut().filter(|r| r.running()) {
+        for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
             if r.episode_ended || !recurrent {
-                r.policy.refresh(be, agent);
+                r.policy.refresh(be, learners.seed(s).0);
             }
             r.ls.win_steps += 1;
             r.ls.step += 1;
@@ -759,8 +782,8 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
         // evaluate
         if step.is_multiple_of(cfg.eval_every) || step == cfg.steps {
             // the window's statistics and divergence flags: the one read of the window
-            let window = agent.take_stats(be);
-            let bad = agent.parameter_check_seeds(be);
+            let window = learners.take_stats(be);
+            let bad = learners.parameter_check_seeds(be);
             let wall = start.elapsed().as_secs_f64();
             let several = runs.len() > 1;
             for ((s, r), win) in runs.iter_mut().enumerate().zip(window).filter(|((_, r), _)| r.running()) {
@@ -776,7 +799,8 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
                     r.diverge(msg.clone());
                     continue;
                 }
-                let rec = r.evaluate_and_log(be, agent, s, stats, wall)?;
+                let (agent, i) = learners.seed_mut(s);
+                let rec = r.evaluate_and_log(be, agent, i, stats, wall)?;
                 if progress {
                     bar.println(format_record(&rec, several.then_some(r.cfg.seed)));
                 }
@@ -788,13 +812,14 @@ fn run<B: Backend>(be: &B, agent: &mut Agent<B>, runs: &mut [SeedRun<B>], progre
         if step.is_multiple_of(every) || step == cfg.steps || stop {
             let wall = start.elapsed().as_secs_f64();
             // a seed that diverged since the last evaluation keeps its previous checkpoint
-            for (r, bad) in runs.iter_mut().zip(agent.divergences(be)) {
+            for (r, bad) in runs.iter_mut().zip(learners.divergences(be)) {
                 if let (Some(msg), true) = (bad, r.running()) {
                     r.diverge(msg);
                 }
             }
             for (s, r) in runs.iter_mut().enumerate().filter(|(_, r)| r.running()) {
-                r.checkpoint(be, agent, s, wall)?;
+                let (agent, i) = learners.seed(s);
+                r.checkpoint(be, agent, i, wall)?;
             }
         }
         if stop {

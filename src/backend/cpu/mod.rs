@@ -103,8 +103,9 @@ struct Packed<T> {
     data: Arc<Vec<T>>,
 }
 
-/// Packed weights kept: a few networks' layers, in both layouts; older entries are dropped.
-const PACKED_KEPT: usize = 32;
+/// Packed weights kept: a few networks' layers, in both layouts, for several seeds' agents;
+/// older entries are dropped.
+const PACKED_KEPT: usize = 64;
 
 impl<T: Scalar> Default for CpuBackend<T> {
     fn default() -> Self {
@@ -134,18 +135,20 @@ impl<T: Scalar> CpuBackend<T> {
         let wd = w.r();
         let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len(), pack, block);
         let stamp = w.stamp();
-        let mut cache = self.packed.lock().unwrap();
         let mut old = None;
-        if let Some(i) = cache.iter().position(|e| e.key == key) {
-            let e = cache.remove(i);
-            if e.stamp == stamp {
-                let data = e.data.clone();
-                cache.insert(0, e);
-                return data;
+        {
+            let mut cache = self.packed.lock().unwrap();
+            if let Some(i) = cache.iter().position(|e| e.key == key) {
+                let e = cache.remove(i);
+                if e.stamp == stamp {
+                    let data = e.data.clone();
+                    cache.insert(0, e);
+                    return data;
+                }
+                // the weights changed (an Adam step): refill the old copy unless a caller still holds it
+                old = Arc::try_unwrap(e.data).ok();
             }
-            // the weights changed (an Adam step): refill the old copy unless a caller still holds it
-            old = Arc::try_unwrap(e.data).ok();
-        }
+        } // packed without the lock: seeds updating side by side pack their own weights at once
         let src = &wd[w.range()];
         let mut data = old.unwrap_or_else(|| vec![T::ZERO; src.len()]);
         assert_eq!(data.len(), modules * rows * cols, "packed: weights of {modules} modules of {rows}x{cols}");
@@ -179,6 +182,7 @@ impl<T: Scalar> CpuBackend<T> {
             })
         });
         let data = Arc::new(data);
+        let mut cache = self.packed.lock().unwrap();
         cache.insert(0, Packed { key, stamp, data: data.clone() });
         cache.truncate(PACKED_KEPT);
         data

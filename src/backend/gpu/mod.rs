@@ -24,9 +24,10 @@ mod random;
 mod reduce;
 mod rnn;
 
-use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::sync::Mutex;
 
 use anyhow::{anyhow, bail, Result};
 
@@ -119,14 +120,14 @@ pub struct GpuBackend {
     info: wgpu::AdapterInfo,
     limits: wgpu::Limits,
     gemm_variant: GemmVariant,
-    kernels: RefCell<HashMap<KernelKey, Arc<Kernel>>>,
-    bind_groups: RefCell<HashMap<(u64, Vec<u64>), wgpu::BindGroup>>,
-    pending: RefCell<Vec<Cmd>>,
-    next_id: Cell<u64>,
-    dispatches: Cell<u64>,
-    submits: Cell<u64>,
+    kernels: Mutex<HashMap<KernelKey, Arc<Kernel>>>,
+    bind_groups: Mutex<HashMap<(u64, Vec<u64>), wgpu::BindGroup>>,
+    pending: Mutex<Vec<Cmd>>,
+    next_id: AtomicU64,
+    dispatches: AtomicU64,
+    submits: AtomicU64,
     /// Host transfers: reads (each a full round trip), writes, and their bytes.
-    transfers: Cell<Transfers>,
+    transfers: Mutex<Transfers>,
     /// Bound where a kernel's layout has a slot the op does not use.
     dummy: GpuTensor,
     /// Second and third dummies, for kernels with several optional read-write slots (one
@@ -186,13 +187,13 @@ impl GpuBackend {
             info,
             limits,
             gemm_variant,
-            kernels: RefCell::new(HashMap::new()),
-            bind_groups: RefCell::new(HashMap::new()),
-            pending: RefCell::new(Vec::new()),
-            next_id: Cell::new(1),
-            dispatches: Cell::new(0),
-            submits: Cell::new(0),
-            transfers: Cell::new(Transfers::default()),
+            kernels: Mutex::new(HashMap::new()),
+            bind_groups: Mutex::new(HashMap::new()),
+            pending: Mutex::new(Vec::new()),
+            next_id: AtomicU64::new(1),
+            dispatches: AtomicU64::new(0),
+            submits: AtomicU64::new(0),
+            transfers: Mutex::new(Transfers::default()),
         })
     }
 
@@ -211,20 +212,20 @@ impl GpuBackend {
 
     /// Dispatches recorded since creation (benchmarks report dispatches per unroll).
     pub fn dispatch_count(&self) -> u64 {
-        self.dispatches.get()
+        self.dispatches.load(Ordering::Relaxed)
     }
 
     pub fn submit_count(&self) -> u64 {
-        self.submits.get()
+        self.submits.load(Ordering::Relaxed)
     }
 
     /// Reads, writes and their bytes since creation (benchmarks report them per update).
     pub fn transfers(&self) -> Transfers {
-        self.transfers.get()
+        *self.transfers.lock().unwrap()
     }
 
     fn count_transfer(&self, read: bool, bytes: u64) {
-        let mut t = self.transfers.get();
+        let mut t = self.transfers.lock().unwrap();
         if read {
             t.reads += 1;
             t.bytes_down += bytes;
@@ -232,13 +233,10 @@ impl GpuBackend {
             t.writes += 1;
             t.bytes_up += bytes;
         }
-        self.transfers.set(t);
     }
 
     fn new_id(&self) -> u64 {
-        let id = self.next_id.get();
-        self.next_id.set(id + 1);
-        id
+        self.next_id.fetch_add(1, Ordering::Relaxed)
     }
 
     fn alloc(&self, len: usize) -> Arc<GpuBuf> {
@@ -263,8 +261,9 @@ impl GpuBackend {
     }
 
     fn kernel(&self, key: KernelKey) -> Arc<Kernel> {
-        if let Some(k) = self.kernels.borrow().get(&key) {
-            return k.clone();
+        let known = self.kernels.lock().unwrap().get(&key).cloned();
+        if let Some(k) = known {
+            return k;
         }
         let src = SHADERS.iter().find(|(f, _)| *f == key.file).map(|(_, s)| *s).expect("known shader");
         let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -303,7 +302,7 @@ impl GpuBackend {
             cache: None,
         });
         let k = Arc::new(Kernel { pipeline, layout, id: self.new_id() });
-        self.kernels.borrow_mut().insert(key, k.clone());
+        self.kernels.lock().unwrap().insert(key, k.clone());
         k
     }
 
@@ -323,7 +322,7 @@ impl GpuBackend {
         let ids: Vec<u64> = bufs.iter().map(|t| t.storage.id).collect();
         let cache_key = (k.id, ids);
         let bind_group = {
-            let mut cache = self.bind_groups.borrow_mut();
+            let mut cache = self.bind_groups.lock().unwrap();
             if cache.len() > 8192 {
                 cache.clear(); // bounds memory held by bind groups of dropped temporaries
             }
@@ -349,8 +348,8 @@ impl GpuBackend {
         let mut imm = bytemuck::bytes_of(params).to_vec();
         assert!(imm.len() as u32 <= MAX_IMMEDIATES, "kernel parameters exceed {MAX_IMMEDIATES} bytes");
         imm.resize(imm.len().div_ceil(4) * 4, 0);
-        self.pending.borrow_mut().push(Cmd::Dispatch { pipeline: k.pipeline.clone(), bind_group, imm, groups });
-        self.dispatches.set(self.dispatches.get() + 1);
+        self.pending.lock().unwrap().push(Cmd::Dispatch { pipeline: k.pipeline.clone(), bind_group, imm, groups });
+        self.dispatches.fetch_add(1, Ordering::Relaxed);
     }
 
     /// A 1-D launch over `n` items with `wg`-wide workgroups, folded into 2-D when it exceeds the
@@ -366,7 +365,7 @@ impl GpuBackend {
     }
 
     fn submit_pending(&self, extra: Option<(&wgpu::Buffer, &wgpu::Buffer, u64, u64)>) {
-        let cmds = std::mem::take(&mut *self.pending.borrow_mut());
+        let cmds = std::mem::take(&mut *self.pending.lock().unwrap());
         if cmds.is_empty() && extra.is_none() {
             return;
         }
@@ -396,7 +395,7 @@ impl GpuBackend {
             enc.copy_buffer_to_buffer(src, off, dst, 0, bytes);
         }
         self.queue.submit(Some(enc.finish()));
-        self.submits.set(self.submits.get() + 1);
+        self.submits.fetch_add(1, Ordering::Relaxed);
     }
 
     /// Wait until the device is idle (benchmarks time whole submissions with this).
@@ -485,7 +484,7 @@ impl Backend for GpuBackend {
         if src.is_empty() {
             return;
         }
-        self.pending.borrow_mut().push(Cmd::Copy {
+        self.pending.lock().unwrap().push(Cmd::Copy {
             src: src.storage.clone(),
             src_off: (src.offset * 4) as u64,
             dst: dst.storage.clone(),
