@@ -20,11 +20,6 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * WG;
 }
 
-// By bit pattern: shader compilers may assume `x == x` and fold `x != x` away.
-fn is_nan(x: f32) -> bool {
-    return (bitcast<u32>(x) & 0x7fffffffu) > 0x7f800000u;
-}
-
 @compute @workgroup_size(WG, 1, 1)
 fn fill(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
@@ -43,7 +38,7 @@ fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
     var r = x;
     switch p.op {
         case 0u: { r = select(0.0, x, x > 0.0 || is_nan(x)); }   // relu, NaN passes
-        case 1u: { r = tanh(x); }
+        case 1u: { r = tanh_acc(x); }
         case 2u: { r = 1.0 / (1.0 + exp(-x)); }
         default: { r = p.scalar * x; }                           // scale
     }

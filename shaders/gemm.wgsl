@@ -23,11 +23,6 @@ var<immediate> p: Params;
 @group(0) @binding(2) var<storage, read> Bias: array<f32>;
 @group(0) @binding(3) var<storage, read_write> C: array<f32>;
 
-// By bit pattern: shader compilers may assume `x == x` and fold `x != x` away.
-fn is_nan(x: f32) -> bool {
-    return (bitcast<u32>(x) & 0x7fffffffu) > 0x7f800000u;
-}
-
 override WG_X: u32 = 16u;
 override WG_Y: u32 = 4u;
 
@@ -38,7 +33,7 @@ fn activate(x: f32) -> f32 {
         return select(0.0, x, x > 0.0 || is_nan(x));
     }
     if (act == 2u) {
-        return tanh(x);
+        return tanh_acc(x);
     }
     return x;
 }

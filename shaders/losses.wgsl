@@ -46,11 +46,6 @@ const ST_ENTROPY: u32 = 8u;
 const ST_DIVERGED_AT: u32 = 18u;
 const ST_WIDTH: u32 = 24u;
 
-// By bit pattern: shader compilers may assume `x == x` and fold `x != x` away.
-fn is_nan(x: f32) -> bool {
-    return (bitcast<u32>(x) & 0x7fffffffu) > 0x7f800000u;
-}
-
 fn is_finite(x: f32) -> bool {
     return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
 }
@@ -65,11 +60,6 @@ fn nan_min(a: f32, b: f32) -> f32 {
         return bitcast<f32>(0x7fc00000u);
     }
     return min(a, b);
-}
-
-// tanh that saturates instead of dividing infinities
-fn tanh_safe(u: f32) -> f32 {
-    return select(tanh(u), sign(u), abs(u) > 10.0);
 }
 
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
@@ -145,7 +135,7 @@ fn squash(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
         let ls = clamp_nan(R0[p.o0 + r * 2u * ad + ad + d], LOG_STD_MIN, LOG_STD_MAX);
         let e = R1[p.o1 + r * ad + d];
         let u = mu + exp(ls) * e;
-        W0[p.o2 + r * ad + d] = tanh_safe(u);
+        W0[p.o2 + r * ad + d] = tanh_acc(u);
         // log N(u; mu, sigma) - log(1 - tanh(u)^2), the latter as 2(log 2 - u - softplus(-2u))
         let softplus = max(-2.0 * u, 0.0) + log(1.0 + exp(-abs(2.0 * u)));
         logp = logp - 0.5 * e * e - ls - HALF_LN_TAU - 2.0 * (LN_2 - u - softplus);

@@ -83,12 +83,12 @@ fn rnn_step(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (CELL == 0u) {
             let i = sigm(XP[xo + j] + BH[bo + j] + acc[r][0]);
             let f = sigm(XP[xo + H + j] + BH[bo + H + j] + acc[r][1]);
-            let g = tanh(XP[xo + 2u * H + j] + BH[bo + 2u * H + j] + acc[r][2]);
+            let g = tanh_acc(XP[xo + 2u * H + j] + BH[bo + 2u * H + j] + acc[r][2]);
             let o = sigm(XP[xo + 3u * H + j] + BH[bo + 3u * H + j] + acc[r][3]);
             let csi = p.o4 + (md * (T + 1u) + p.t) * B * H + b * H + j;
             let c = f * CS[csi] + i * g;
             CS[csi + B * H] = c;
-            HS[ho] = o * tanh(c);
+            HS[ho] = o * tanh_acc(c);
             if (keep) {
                 CACHE[ci] = i;
                 CACHE[ci + H] = f;
@@ -99,7 +99,7 @@ fn rnn_step(@builtin(global_invocation_id) gid: vec3<u32>) {
             let rr = sigm(XP[xo + j] + BH[bo + j] + acc[r][0]);
             let z = sigm(XP[xo + H + j] + BH[bo + H + j] + acc[r][1]);
             let hn = BH[bo + 2u * H + j] + acc[r][2];
-            let n = tanh(XP[xo + 2u * H + j] + rr * hn);
+            let n = tanh_acc(XP[xo + 2u * H + j] + rr * hn);
             HS[ho] = (1.0 - z) * n + z * HS[hi];
             if (keep) {
                 CACHE[ci] = rr;
@@ -108,7 +108,7 @@ fn rnn_step(@builtin(global_invocation_id) gid: vec3<u32>) {
                 CACHE[ci + 3u * H] = hn;
             }
         } else {
-            HS[ho] = tanh(XP[xo + j] + BH[bo + j] + acc[r][0]);
+            HS[ho] = tanh_acc(XP[xo + j] + BH[bo + j] + acc[r][0]);
         }
     }
 }
@@ -188,7 +188,7 @@ fn rnn_step_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
             let f = CB[ci + H];
             let g = CB[ci + 2u * H];
             let o = CB[ci + 3u * H];
-            let tc = tanh(c);
+            let tc = tanh_acc(c);
             let dc = CARRY[ki] + d0 * o * (1.0 - tc * tc);
             DXP[xi] = dc * g * i * (1.0 - i);
             DXP[xi + H] = dc * c_prev * f * (1.0 - f);

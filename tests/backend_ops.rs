@@ -11,17 +11,25 @@ use rocp_gpu::backend::{Act, AdamStep, Backend, Binary, Gemm, TensorView, Unary}
 
 /// Run `f` on the f64 reference, the f32 CPU backend and every GPU variant; compare.
 /// (Arguments are evaluated once per backend: pass plain values, not `rng` calls.)
+/// f32 CPU and every GPU variant against the f64 CPU backend, compared by `assert_close`
+/// (norm-wise relative error) or, with `abs` first, by `assert_close_abs` (elementwise).
 macro_rules! parity {
-    ($what:expr, $tol:expr, $gpus:expr, $f:ident $(, $arg:expr)*) => {{
+    (abs $what:expr, $tol:expr, $gpus:expr, $f:ident $(, $arg:expr)*) => {
+        parity!(@with assert_close_abs, $what, $tol, $gpus, $f $(, $arg)*)
+    };
+    ($what:expr, $tol:expr, $gpus:expr, $f:ident $(, $arg:expr)*) => {
+        parity!(@with assert_close, $what, $tol, $gpus, $f $(, $arg)*)
+    };
+    (@with $check:ident, $what:expr, $tol:expr, $gpus:expr, $f:ident $(, $arg:expr)*) => {{
         let want: Vec<Vec<f64>> = $f(&CpuBackend::<f64>::new() $(, $arg)*);
         let got32: Vec<Vec<f64>> = $f(&CpuBackend::<f32>::new() $(, $arg)*);
         for (i, (g, w)) in got32.iter().zip(&want).enumerate() {
-            assert_close(&format!("{} [cpu f32, output {i}]", $what), g, w, $tol);
+            $check(&format!("{} [cpu f32, output {i}]", $what), g, w, $tol);
         }
         for gpu in $gpus.iter() {
             let got: Vec<Vec<f64>> = $f(gpu $(, $arg)*);
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                assert_close(&format!("{} [{}, output {i}]", $what, gpu.describe()), g, w, $tol);
+                $check(&format!("{} [{}, output {i}]", $what, gpu.describe()), g, w, $tol);
             }
         }
     }};
@@ -185,11 +193,11 @@ fn elementwise_ops_match_f64_reference() {
     for &n in &[1usize, 3, 17, 255, 257, 70_001] {
         for op in [Unary::Relu, Unary::Tanh, Unary::Sigmoid, Unary::Scale(-1.7)] {
             let seed = rng.next_u64();
-            parity!(format!("unary {op:?} n={n}"), 1e-6, gpus, unary_case, op, n, seed);
+            parity!(abs format!("unary {op:?} n={n}"), 1e-6, gpus, unary_case, op, n, seed);
         }
         for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::ReluGrad, Binary::TanhGrad, Binary::SigmoidGrad] {
             let seed = rng.next_u64();
-            parity!(format!("binary {op:?} n={n}"), 1e-6, gpus, binary_case, op, n, seed);
+            parity!(abs format!("binary {op:?} n={n}"), 1e-6, gpus, binary_case, op, n, seed);
         }
     }
 }
@@ -410,7 +418,7 @@ fn randn_is_the_same_stream_everywhere() {
         let key = rng.next_u64();
         // counters near 2^32 exercise the 64-bit carry in the shader
         let ctr = if n == 17 { (1u64 << 32) - 5 } else { rng.next_u64() >> 8 };
-        parity!(format!("randn n={n}"), 2e-5, gpus, randn_case, n, key, ctr);
+        parity!(abs format!("randn n={n}"), 2e-5, gpus, randn_case, n, key, ctr);
         let be = CpuBackend::<f64>::new();
         let r = randn_case(&be, n, key, ctr);
         assert_eq!(&r[0][3..], &r[1][..], "stream offset");

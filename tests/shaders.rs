@@ -11,7 +11,8 @@ fn every_shader_file_is_listed() {
         .filter(|n| n.ends_with(".wgsl"))
         .collect();
     on_disk.sort();
-    let mut listed: Vec<String> = SHADERS.iter().map(|(n, _)| n.to_string()).collect();
+    // common.wgsl is the prelude of every listed file
+    let mut listed: Vec<String> = SHADERS.iter().map(|(n, _)| n.to_string()).chain(["common.wgsl".into()]).collect();
     listed.sort();
     assert_eq!(on_disk, listed, "shaders/ and backend::gpu::SHADERS must list the same files");
 }

@@ -44,7 +44,9 @@ impl Layout {
     }
 }
 
-/// The agents of a run's seeds; seed `s` is addressed by its index in the run.
+/// The agents of a run's seeds; seed `s` is addressed by its index in the run (one per run:
+/// the variants' size difference does not matter).
+#[allow(clippy::large_enum_variant)]
 pub enum Learners<B: Backend> {
     Batched(Agent<B>),
     PerSeed(Vec<Agent<B>>),

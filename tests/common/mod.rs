@@ -128,6 +128,18 @@ pub fn assert_close(what: &str, got: &[f64], want: &[f64], tol: f64) {
     );
 }
 
+/// Every element within `tol · max(|want|, 1)` (NaN only where NaN is wanted): for values of
+/// order one, where a norm-wise relative error of a single near-zero output (tanh near 0, a
+/// normal draw near 0, `1 − y²` near |y| = 1) would measure the rounding of its inputs.
+pub fn assert_close_abs(what: &str, got: &[f64], want: &[f64], tol: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length mismatch");
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let ok =
+            if w.is_nan() || g.is_nan() { w.is_nan() && g.is_nan() } else { (g - w).abs() <= tol * w.abs().max(1.0) };
+        assert!(ok, "{what}: element {i} is {g}, want {w} (tolerance {tol:.1e} of max(|want|, 1))");
+    }
+}
+
 pub fn len_of<T: TensorView>(t: &T) -> usize {
     t.len()
 }

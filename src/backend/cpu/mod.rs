@@ -568,7 +568,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
 
     fn sum_squares(&self, x: &CpuTensor<T>, out: &CpuTensor<T>) {
         let rows = out.len();
-        assert!(rows > 0 && x.len() % rows == 0, "sum_squares: {:?} is not {rows} rows", x.shape);
+        assert!(rows > 0 && x.len().is_multiple_of(rows), "sum_squares: {:?} is not {rows} rows", x.shape);
         no_alias("sum_squares", out, &[x]);
         let len = x.len() / rows;
         let xs = x.r();
@@ -582,7 +582,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
 
     fn clip_by_norm(&self, g: &CpuTensor<T>, sumsq: &CpuTensor<T>, max_norm: f32) {
         let rows = sumsq.len();
-        assert!(rows > 0 && g.len() % rows == 0, "clip_by_norm: {:?} is not {rows} rows", g.shape);
+        assert!(rows > 0 && g.len().is_multiple_of(rows), "clip_by_norm: {:?} is not {rows} rows", g.shape);
         no_alias("clip_by_norm", g, &[sumsq]);
         let len = g.len() / rows;
         let maxn = T::from_f64(max_norm as f64);

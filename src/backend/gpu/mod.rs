@@ -40,16 +40,25 @@ use super::{
 
 pub use gemm::GemmVariant;
 
-/// All WGSL sources, by file name, for validation tests and the pipeline cache.
+/// Math every kernel file uses (`is_nan`, an accurate `tanh_acc`), prepended to each of them.
+pub const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+
+/// All WGSL kernel sources, by file name, each with [`COMMON`] in front (validation tests and
+/// the pipeline cache).
+macro_rules! kernel_file {
+    ($f:literal) => {
+        ($f, concat!(include_str!("../../../shaders/common.wgsl"), include_str!(concat!("../../../shaders/", $f))))
+    };
+}
 pub const SHADERS: &[(&str, &str)] = &[
-    ("gemm.wgsl", include_str!("../../../shaders/gemm.wgsl")),
-    ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
-    ("indexing.wgsl", include_str!("../../../shaders/indexing.wgsl")),
-    ("reduce.wgsl", include_str!("../../../shaders/reduce.wgsl")),
-    ("optim.wgsl", include_str!("../../../shaders/optim.wgsl")),
-    ("random.wgsl", include_str!("../../../shaders/random.wgsl")),
-    ("rnn.wgsl", include_str!("../../../shaders/rnn.wgsl")),
-    ("losses.wgsl", include_str!("../../../shaders/losses.wgsl")),
+    kernel_file!("gemm.wgsl"),
+    kernel_file!("elementwise.wgsl"),
+    kernel_file!("indexing.wgsl"),
+    kernel_file!("reduce.wgsl"),
+    kernel_file!("optim.wgsl"),
+    kernel_file!("random.wgsl"),
+    kernel_file!("rnn.wgsl"),
+    kernel_file!("losses.wgsl"),
 ];
 
 /// Largest parameter block a kernel takes (bytes of push constants).
@@ -243,7 +252,7 @@ impl GpuBackend {
         // Round up so vec4 reads at the end stay inside the buffer, and never bind 0 bytes.
         let bytes = (len.max(1).div_ceil(4) * 16) as u64;
         assert!(
-            bytes <= self.limits.max_storage_buffer_binding_size as u64,
+            bytes <= self.limits.max_storage_buffer_binding_size,
             "tensor of {len} elements exceeds the adapter's storage binding limit of {} bytes",
             self.limits.max_storage_buffer_binding_size
         );
@@ -309,7 +318,7 @@ impl GpuBackend {
     /// Record one dispatch of `key` over `groups` workgroups with `bufs` bound in order.
     fn dispatch<P: bytemuck::Pod>(&self, key: KernelKey, bufs: &[&GpuTensor], params: &P, groups: [u32; 3]) {
         assert_eq!(bufs.len(), (key.reads + key.writes) as usize, "binding count of {}", key.entry);
-        if groups.iter().any(|&g| g == 0) {
+        if groups.contains(&0) {
             return;
         }
         let max = self.limits.max_compute_workgroups_per_dimension;

@@ -72,7 +72,7 @@ pub(super) fn polyak(be: &GpuBackend, target: &GpuTensor, source: &GpuTensor, rh
 
 pub(super) fn clip_by_norm(be: &GpuBackend, g: &GpuTensor, sumsq: &GpuTensor, max_norm: f32) {
     let rows = sumsq.len();
-    assert!(rows > 0 && g.len() % rows == 0, "clip_by_norm: {:?} is not {rows} rows", g.shape);
+    assert!(rows > 0 && g.len().is_multiple_of(rows), "clip_by_norm: {:?} is not {rows} rows", g.shape);
     no_alias("clip_by_norm", g, &[sumsq]);
     // m_off carries the row length
     let p =

@@ -47,7 +47,7 @@ pub(super) fn sum_rows(
 
 pub(super) fn sum_squares(be: &GpuBackend, x: &GpuTensor, out: &GpuTensor) {
     let rows = out.len();
-    assert!(rows > 0 && x.len() % rows == 0, "sum_squares: {:?} is not {rows} rows", x.shape);
+    assert!(rows > 0 && x.len().is_multiple_of(rows), "sum_squares: {:?} is not {rows} rows", x.shape);
     no_alias("sum_squares", out, &[x]);
     let p = Params {
         modules: 0,
