@@ -414,11 +414,13 @@ fn randn_case<B: Backend>(be: &B, n: usize, key: u64, ctr: u64) -> Vec<Vec<f64>>
 fn randn_is_the_same_stream_everywhere() {
     let gpus = gpu_variants();
     let mut rng = Rng::fresh("randn");
-    for &n in &[4usize, 17, 257, 70_001] {
+    // n − 3 values from the offset: at least 5 of them, so the norm-wise error does not rest on
+    // one draw near 0 (n = 17: a partial group of 4)
+    for &n in &[8usize, 17, 257, 70_001] {
         let key = rng.next_u64();
         // counters near 2^32 exercise the 64-bit carry in the shader
         let ctr = if n == 17 { (1u64 << 32) - 5 } else { rng.next_u64() >> 8 };
-        parity!(abs format!("randn n={n}"), 2e-5, gpus, randn_case, n, key, ctr);
+        parity!(format!("randn n={n}"), 2e-5, gpus, randn_case, n, key, ctr);
         let be = CpuBackend::<f64>::new();
         let r = randn_case(&be, n, key, ctr);
         assert_eq!(&r[0][3..], &r[1][..], "stream offset");
