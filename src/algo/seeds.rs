@@ -29,7 +29,7 @@ pub enum Layout {
     Auto,
     /// One agent, every seed in the module dimension (one dispatch covers all seeds).
     Batched,
-    /// One agent per seed; their updates run side by side on the thread pool.
+    /// One agent per seed; on the CPU their updates run side by side on the thread pool.
     PerSeed,
 }
 
@@ -123,7 +123,12 @@ impl<B: Backend> Learners<B> {
                 assert_eq!(batches.len(), v.len(), "one batch (or None) per seed");
                 let mut work: Vec<(&mut Agent<B>, &Batch)> =
                     v.iter_mut().zip(batches).filter_map(|(a, b)| b.map(|b| (a, b))).collect();
-                work.par_iter_mut().for_each(|(a, b)| a.update_seeds(be, &[Some(*b)], train_actor));
+                if be.is_cpu() {
+                    work.par_iter_mut().for_each(|(a, b)| a.update_seeds(be, &[Some(*b)], train_actor));
+                } else {
+                    // a device queue gains nothing from threads recording into it
+                    work.iter_mut().for_each(|(a, b)| a.update_seeds(be, &[Some(*b)], train_actor));
+                }
             }
         }
     }
