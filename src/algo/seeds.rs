@@ -9,9 +9,6 @@
 //! do them side by side. Both layouts give every seed exactly what its one-seed run computes
 //! (tests/agents.rs, tests/seeds.rs), so the choice changes speed only.
 
-use std::path::Path;
-
-use anyhow::Result;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -77,11 +74,13 @@ impl<B: Backend> Learners<B> {
         }
     }
 
-    /// The layout in use (never `Auto`).
-    pub fn layout(&self) -> Layout {
+    /// How the seeds are laid out, for the start of a run's output.
+    pub fn describe(&self) -> String {
         match self {
-            Learners::Batched(_) => Layout::Batched,
-            Learners::PerSeed(_) => Layout::PerSeed,
+            Learners::Batched(_) => "one batched agent (every seed in the module dimension)".into(),
+            Learners::PerSeed(_) => {
+                format!("one agent per seed, updated side by side on {} threads", rayon::current_num_threads())
+            }
         }
     }
 
@@ -89,13 +88,6 @@ impl<B: Backend> Learners<B> {
         match self {
             Learners::Batched(a) => &a.cfg,
             Learners::PerSeed(v) => &v[0].cfg,
-        }
-    }
-
-    pub fn seeds(&self) -> usize {
-        match self {
-            Learners::Batched(a) => a.seeds,
-            Learners::PerSeed(v) => v.len(),
         }
     }
 
@@ -152,16 +144,6 @@ impl<B: Backend> Learners<B> {
     pub fn poison_seed(&self, be: &B, s: usize) {
         let (a, i) = self.seed(s);
         a.poison_seed(be, i);
-    }
-
-    pub fn save_seed(&self, be: &B, s: usize, dir: &Path) -> Result<()> {
-        let (a, i) = self.seed(s);
-        a.save_seed(be, i, dir)
-    }
-
-    pub fn load_seed(&mut self, be: &B, s: usize, dir: &Path) -> Result<()> {
-        let (a, i) = self.seed_mut(s);
-        a.load_seed(be, i, dir)
     }
 
     /// One value per seed, in seed order, from a per-agent query.

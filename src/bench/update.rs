@@ -68,15 +68,41 @@ pub enum Size {
     Fidelity,
 }
 
+impl Size {
+    const ALL: [Size; 3] = [Size::Paper, Size::Small, Size::Fidelity];
+
+    /// The `--size` name (also what the PyTorch script is told).
+    pub fn name(self) -> &'static str {
+        match self {
+            Size::Paper => "paper",
+            Size::Small => "small",
+            Size::Fidelity => "fidelity",
+        }
+    }
+
+    /// (LSTM layers, LSTM hidden, MLP hidden sizes).
+    fn nets(self) -> (usize, usize, Vec<usize>) {
+        match self {
+            Size::Paper => (2, 256, vec![256, 256]),
+            Size::Small => (1, 32, vec![64, 64]),
+            Size::Fidelity => (1, 64, vec![128, 128]),
+        }
+    }
+
+    fn describe(self) -> String {
+        let (l, h, m) = self.nets();
+        let m: Vec<String> = m.iter().map(|x| x.to_string()).collect();
+        format!("LSTM {l}x{h}, MLP {}", m.join("x"))
+    }
+}
+
 impl std::str::FromStr for Size {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Size> {
-        match s {
-            "paper" => Ok(Size::Paper),
-            "small" => Ok(Size::Small),
-            "fidelity" => Ok(Size::Fidelity),
-            o => anyhow::bail!("unknown size '{o}'; valid: paper, small, fidelity"),
-        }
+        Size::ALL.into_iter().find(|z| z.name() == s).ok_or_else(|| {
+            let valid: Vec<&str> = Size::ALL.iter().map(|z| z.name()).collect();
+            anyhow::anyhow!("unknown size '{s}'; valid: {}", valid.join(", "))
+        })
     }
 }
 
@@ -109,11 +135,7 @@ fn setup<B: Backend>(
     layout: Layout,
 ) -> Result<(Learners<B>, Vec<Batch>, u64)> {
     let mut cfg = AgentConfig::paper(algo)?;
-    match size {
-        Size::Paper => {}
-        Size::Small => (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 32, vec![64, 64]),
-        Size::Fidelity => (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = (1, 64, vec![128, 128]),
-    }
+    (cfg.rnn_layers, cfg.rnn_hidden, cfg.mlp_hidden) = size.nets();
     let cycle = if cfg.rule == Rule::Td3 { cfg.policy_delay.max(1) } else { 1 };
     let (od, ad) = (3, 1);
     let (t, b) = if cfg.recurrent() { (t, 10) } else { (1, 100) };
@@ -228,11 +250,7 @@ pub fn run(
     let mut rows = Vec::new();
     let cpu_be = CpuBackend::<f32>::new();
     let seeds = seeds.max(1);
-    let size_name = match size {
-        Size::Paper => "paper",
-        Size::Small => "small",
-        Size::Fidelity => "fidelity",
-    };
+    let size_name = size.name();
     let mut flip = false;
     for (algo, t) in cases {
         if cpu {
@@ -314,11 +332,7 @@ pub fn run(
 
 pub fn table(rep: &Report, size: Size) -> String {
     let rows = &rep.rows;
-    let nets = match size {
-        Size::Paper => "LSTM 2x256, MLP 256x256",
-        Size::Small => "LSTM 1x32, MLP 64x64",
-        Size::Fidelity => "LSTM 1x64, MLP 128x128",
-    };
+    let nets = size.describe();
     let mut s = format!(
         "B=10 episodes x T steps (MLP agents: 100 transitions), {nets}; medians. Machine: {}; load average {:.1} before, {:.1} after\n",
         rep.machine, rep.load.0, rep.load.1

@@ -740,13 +740,7 @@ fn run<B: Backend>(
     if progress {
         eprintln!("acting on: {}", runs[0].policy.describe(be));
         if runs.len() > 1 {
-            let how = match learners.layout() {
-                crate::algo::Layout::PerSeed => {
-                    format!("one agent per seed, updated side by side on {} threads", rayon::current_num_threads())
-                }
-                _ => "one batched agent (every seed in the module dimension)".to_string(),
-            };
-            eprintln!("seeds: {} ({how})", runs.len());
+            eprintln!("seeds: {} ({})", runs.len(), learners.describe());
         }
     }
     let every = cfg.checkpoint_every.max(1);

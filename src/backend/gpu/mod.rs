@@ -40,16 +40,15 @@ use super::{
 
 pub use gemm::GemmVariant;
 
-/// Math every kernel file uses (`is_nan`, an accurate `tanh_acc`), prepended to each of them.
-pub const COMMON: &str = include_str!("../../../shaders/common.wgsl");
-
-/// All WGSL kernel sources, by file name, each with [`COMMON`] in front (validation tests and
-/// the pipeline cache).
+/// A kernel file with `shaders/common.wgsl` (the math every kernel uses: `is_nan`, an accurate
+/// `tanh_acc`) in front of it.
 macro_rules! kernel_file {
     ($f:literal) => {
         ($f, concat!(include_str!("../../../shaders/common.wgsl"), include_str!(concat!("../../../shaders/", $f))))
     };
 }
+/// All WGSL kernel sources, by file name, each with the common prelude (validation tests and the
+/// pipeline cache).
 pub const SHADERS: &[(&str, &str)] = &[
     kernel_file!("gemm.wgsl"),
     kernel_file!("elementwise.wgsl"),
