@@ -8,6 +8,7 @@
 
 mod losses;
 mod rnn;
+pub mod rows_gemm;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
@@ -85,15 +86,24 @@ pub struct CpuBackend<T: Scalar = f32> {
 }
 
 /// How `CpuBackend::packed` lays out recurrent weights `W` (`[M, G·H, H]`) per module, in
-/// blocks of `block` hidden units (the last may be narrower), block `j0..j0 + n` at `G·H·j0`:
+/// blocks of `block` hidden units (the last may be narrower), block `j0..j0 + n` at `G·H·j0`.
+/// Inside a block, each step product's right operand (one per gate and `GEMM_COLS` columns
+/// `c0..c0 + nc`) is a contiguous `[K][nc]` matrix: the product streams it in order, which the
+/// prefetchers follow (with a row stride of G·n floats, 4 KiB at one block of 256 units, each
+/// row was a demand miss).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Pack {
-    /// `Wᵀ` of the block's units of every gate, `[H][G][n]`: `p[(k·G + g)·n + j] = W[g·H + j0 + j][k]`
-    /// (the forward product `h·W_hhᵀ`); the field is G.
+    /// `Wᵀ` of the block's units of every gate (the forward product `h·W_hhᵀ`, K = H):
+    /// `p[(g·n + c0)·H + k·nc + u] = W[g·H + j0 + c0 + u][k]`; the field is G.
     Forward(usize),
-    /// The block's columns of `W`, `[G·H][n]`: `p[r·n + j] = W[r][j0 + j]` (the backward `da·W_hh`).
+    /// The block's columns of `W` (the backward `da·W_hh`, K = G·H):
+    /// `p[c0·G·H + r·nc + u] = W[r][j0 + c0 + u]`.
     Backward,
 }
+
+/// Columns of one step product (see `rnn.rs`): fixed, so that every plan makes the same calls
+/// per output element (the `gemm` crate's k-blocking depends on the call's shape).
+const GEMM_COLS: usize = 64;
 
 /// The packed copy of the weights at `key` (storage, offset, length, layout, block) as they were
 /// at `stamp`.
@@ -158,21 +168,24 @@ impl<T: Scalar> CpuBackend<T> {
             // block j0.. is rows·n long (n = its width)
             dm.par_chunks_mut(rows * block).enumerate().for_each(|(blk, d)| {
                 let (j0, n) = (blk * block, d.len() / rows);
-                match pack {
-                    Pack::Backward => {
-                        for (r, d) in d.chunks_exact_mut(n).enumerate() {
-                            d.copy_from_slice(&s[r * h + j0..][..n]);
+                for c0 in (0..n).step_by(GEMM_COLS) {
+                    let nc = GEMM_COLS.min(n - c0);
+                    match pack {
+                        Pack::Backward => {
+                            let d = &mut d[c0 * rows..][..rows * nc];
+                            for (r, d) in d.chunks_exact_mut(nc).enumerate() {
+                                d.copy_from_slice(&s[r * h + j0 + c0..][..nc]);
+                            }
                         }
-                    }
-                    Pack::Forward(g) => {
-                        // 16 source rows (units) at a time, read along k while they stay in L1
-                        for gi in 0..g {
-                            for u0 in (0..n).step_by(16) {
-                                let u1 = (u0 + 16).min(n);
-                                for k in 0..h {
-                                    let o = (k * g + gi) * n;
-                                    for u in u0..u1 {
-                                        d[o + u] = s[(gi * h + j0 + u) * h + k];
+                        Pack::Forward(g) => {
+                            for gi in 0..g {
+                                let d = &mut d[(gi * n + c0) * h..][..h * nc];
+                                // 16 source rows (units) at a time, read along k while they stay in L1
+                                for u0 in (0..nc).step_by(16) {
+                                    for k in 0..h {
+                                        for u in u0..(u0 + 16).min(nc) {
+                                            d[k * nc + u] = s[(gi * h + j0 + c0 + u) * h + k];
+                                        }
                                     }
                                 }
                             }

@@ -17,7 +17,7 @@
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
-use super::{CpuBackend, CpuTensor, Pack, Scalar};
+use super::{CpuBackend, CpuTensor, Pack, Scalar, GEMM_COLS};
 use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape, TensorView};
 
 /// A buffer the step threads share (see the module note for why this is sound).
@@ -63,10 +63,6 @@ pub(super) struct Plan {
     pub(super) block: usize,
     hidden: usize,
 }
-
-/// Columns of one GEMM call in the step products. Fixed, so that every plan runs the same calls
-/// per output element (the `gemm` crate's k-blocking depends on the call's shape).
-const GEMM_COLS: usize = 64;
 
 impl Plan {
     fn new<T>(s: &RnnShape, steps: usize) -> Plan {
@@ -308,28 +304,30 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
     // SAFETY (every `get`, `get_mut` below): this task alone writes `units` of module md at
     // step t+1; step t is only read.
     let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
-    // this task's panel: [H][G][n] (see `CpuBackend::packed`)
+    // The input projection of this step was computed for the whole unroll before it (MBs):
+    // ask for this task's rows now, so that they come to L2 while the products run.
+    for r in 0..b {
+        for k in 0..g {
+            prefetch_l2(&ctx.xp[((md * tt + t) * b + r) * gh + k * h + j0..][..n]);
+        }
+    }
+    // this task's panel: a [H][nc] matrix per gate and GEMM_COLS columns (`Pack::Forward`)
     let panel = &ctx.wt[md * h * gh + j0 * gh..][..h * g * n];
     for k in 0..g {
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
             unsafe {
-                T::gemm_raw(
+                T::gemm_rows(
                     b,
                     h,
                     nc,
-                    T::ONE,
                     h_prev.as_ptr(),
-                    h as isize,
-                    1,
-                    panel[k * n + c0..].as_ptr(),
-                    (g * n) as isize,
-                    1,
-                    T::ZERO,
+                    h,
+                    panel[(k * n + c0) * h..].as_ptr(),
+                    nc,
                     a[k * n + c0..].as_mut_ptr(),
-                    (wd * n) as isize,
-                    1,
+                    wd * n,
                 );
             }
         }
@@ -368,6 +366,21 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
             }
         }
     }
+}
+
+/// Asks for `v`'s cache lines to be brought to L2 (a hint: no effect off x86-64).
+#[inline(always)]
+fn prefetch_l2<T>(v: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    for line in (0..std::mem::size_of_val(v)).step_by(64) {
+        // SAFETY: a prefetch only hints, and the address is inside `v`
+        unsafe {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+            _mm_prefetch::<_MM_HINT_T1>((v.as_ptr() as *const i8).add(line));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
 }
 
 // The gate loops take their slices as separate arguments: `&mut` arguments tell the compiler
@@ -537,28 +550,13 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: R
     if t + 1 < tt {
         let rec = ctx.da.unwrap_or(ctx.dxp);
         let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
-        // this task's panel: [G·H][n] (see `CpuBackend::packed`)
+        // this task's panel: a [G·H][nc] matrix per GEMM_COLS columns (`Pack::Backward`)
         let panel = &ctx.w[md * gh * h + j0 * gh..][..gh * n];
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
             unsafe {
-                T::gemm_raw(
-                    b,
-                    gh,
-                    nc,
-                    T::ONE,
-                    src.as_ptr(),
-                    gh as isize,
-                    1,
-                    panel[c0..].as_ptr(),
-                    n as isize,
-                    1,
-                    T::ZERO,
-                    dh[c0..].as_mut_ptr(),
-                    n as isize,
-                    1,
-                );
+                T::gemm_rows(b, gh, nc, src.as_ptr(), gh, panel[c0 * gh..].as_ptr(), nc, dh[c0..].as_mut_ptr(), n);
             }
         }
     } else {
