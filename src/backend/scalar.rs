@@ -50,6 +50,10 @@ pub trait Scalar:
         Self::ONE / (Self::ONE + (-self).act_exp())
     }
     /// `C = alpha·A·B + beta·C` with arbitrary strides (row-major `m×k` times `k×n`).
+    ///
+    /// # Safety
+    /// A, B and C must hold every element their shapes and strides address; C must not
+    /// overlap A or B.
     #[allow(clippy::too_many_arguments)]
     unsafe fn gemm_raw(
         m: usize,
@@ -67,43 +71,10 @@ pub trait Scalar:
         rsc: isize,
         csc: isize,
     );
-    /// `C = A·B`, row-major with row strides `lda`, `ldb`, `ldc`, for the recurrent steps'
-    /// products, which have few rows (the batch): f32 runs the register-tiled kernels of
-    /// `cpu::rows_gemm` where the CPU has them, anything else the general GEMM.
-    #[allow(clippy::too_many_arguments)]
-    #[inline]
-    unsafe fn gemm_rows(
-        m: usize,
-        k: usize,
-        n: usize,
-        a: *const Self,
-        lda: usize,
-        b: *const Self,
-        ldb: usize,
-        c: *mut Self,
-        ldc: usize,
-    ) {
-        if !Self::gemm_rows_kernel(m, k, n, a, lda, b, ldb, c, ldc) {
-            Self::gemm_raw(m, k, n, Self::ONE, a, lda as isize, 1, b, ldb as isize, 1, Self::ZERO, c, ldc as isize, 1)
-        }
-    }
-    /// The few-rows kernel of `gemm_rows`; false (nothing written) where there is none.
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn gemm_rows_kernel(
-        m: usize,
-        k: usize,
-        n: usize,
-        a: *const Self,
-        lda: usize,
-        b: *const Self,
-        ldb: usize,
-        c: *mut Self,
-        ldc: usize,
-    ) -> bool;
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $name:expr, $exp:path, $tanh:path, $rows:path) => {
+    ($t:ty, $name:expr, $exp:path, $tanh:path) => {
         impl Scalar for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -166,20 +137,6 @@ macro_rules! impl_scalar {
                     m, n, k, c, csc, rsc, read_dst, a, csa, rsa, b, csb, rsb, beta, alpha, false, false, false, par,
                 )
             }
-            #[inline]
-            unsafe fn gemm_rows_kernel(
-                m: usize,
-                k: usize,
-                n: usize,
-                a: *const Self,
-                lda: usize,
-                b: *const Self,
-                ldb: usize,
-                c: *mut Self,
-                ldc: usize,
-            ) -> bool {
-                $rows(m, k, n, a, lda, b, ldb, c, ldc)
-            }
         }
     };
 }
@@ -193,24 +150,8 @@ pub fn gemm_threaded(m: usize, n: usize, k: usize) -> bool {
     m >= 64 && m * n * k >= 1 << 24
 }
 
-impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, crate::backend::cpu::rows_gemm::gemm_rows_f32);
-impl_scalar!(f64, "f64", f64::exp, f64::tanh, no_rows_kernel);
-
-/// f64 (the gradient checks) has no few-rows kernel: the general GEMM is exact enough and fast enough.
-#[allow(clippy::too_many_arguments)]
-unsafe fn no_rows_kernel(
-    _: usize,
-    _: usize,
-    _: usize,
-    _: *const f64,
-    _: usize,
-    _: *const f64,
-    _: usize,
-    _: *mut f64,
-    _: usize,
-) -> bool {
-    false
-}
+impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32);
+impl_scalar!(f64, "f64", f64::exp, f64::tanh);
 
 /// Cephes-style `expf`: x = n·ln2 + r, |r| ≤ ln2/2, degree-6 polynomial for e^r, 2^n from the
 /// exponent bits. Round-to-nearest by the 1.5·2^23 trick so the loop vectorises without SSE4.1.

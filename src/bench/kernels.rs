@@ -88,48 +88,64 @@ pub fn run(samples: usize, include_tiled_on_software: bool) -> Result<Vec<Row>> 
     Ok(rows)
 }
 
-/// The recurrent step product `h·W_hhᵀ` of one LSTM layer of 256 units at B = 10 (10x256x1024),
-/// its weights packed as the CPU backend packs them (a `[256][64]` matrix per 64 columns), on the
-/// CPU: the general GEMM against the few-rows kernel the steps use. With 1 MiB of weights
-/// (one layer, in L2 on a 2 MiB core) and with 4 MiB (four layers in turn, past L2 everywhere).
+/// The recurrent step product `h·W_hhᵀ` of one LSTM layer at B = 10 on the CPU, its weights
+/// in two layouts: strided (the `[H][G·H]` matrix `Wᵀ`, read 64 columns per product: each
+/// weight row is 4·H floats after the last) and packed as the CPU backend packs them (one
+/// contiguous `[H][64]` matrix per 64 columns, which the prefetchers follow). The paper's layer
+/// (256 units, 1 MiB of weights: in L2 on a 2 MiB core), four of them in turn (4 MiB, past L2
+/// everywhere), and the fidelity configs' layer (64 units).
 pub fn step_products(samples: usize) -> Vec<Row> {
-    use crate::backend::cpu::rows_gemm::gemm_rows_f32;
     use crate::backend::scalar::Scalar;
-    let (m, k, n, cols) = (10, 256, 1024, 64);
-    let a: Vec<f32> = (0..m * k).map(|i| ((i as f32 * 0.618).fract() - 0.5) * 0.1).collect();
+    let (m, cols) = (10, 64);
     let mut rows = Vec::new();
-    for layers in [1usize, 4] {
+    for (k, layers) in [(256usize, 1usize), (256, 4), (64, 1)] {
+        let n = 4 * k;
+        let a: Vec<f32> = (0..m * k).map(|i| ((i as f32 * 0.618).fract() - 0.5) * 0.1).collect();
         let w: Vec<f32> = (0..layers * k * n).map(|i| ((i as f32 * 0.377).fract() - 0.5) * 0.1).collect();
         let mut c = vec![0.0f32; m * cols];
-        let label = format!("step product 10x256x1024, {} MiB weights", layers * k * n * 4 >> 20);
+        let kib = layers * k * n * 4 / 1024;
+        let label = format!("step product {m}x{k}x{n}, {kib} KiB");
         let flops = 2.0 * (m * k * n) as f64;
-        // one sample: every layer's product once (each reads its own weights), time per layer
-        let mut time = |kernel: &dyn Fn(&[f32], &mut [f32])| {
+        // one sample: every layer's product a few times (each reads its own weights), per product
+        let reps = (1 << 20) / (layers * k * n);
+        let mut time = |name: &str, offset: &dyn Fn(usize, usize) -> usize, ldb: usize| {
             let t = median_time(
                 || {
-                    for l in 0..layers {
-                        for c0 in (0..n).step_by(cols) {
-                            kernel(&w[(l * n + c0) * k..][..k * cols], &mut c);
+                    for _ in 0..reps {
+                        for l in 0..layers {
+                            for c0 in (0..n).step_by(cols) {
+                                let b = w[offset(l, c0)..].as_ptr();
+                                // SAFETY: every row of B read is inside `w` (both layouts)
+                                unsafe {
+                                    f32::gemm_raw(
+                                        m,
+                                        k,
+                                        cols,
+                                        1.0,
+                                        a.as_ptr(),
+                                        k as isize,
+                                        1,
+                                        b,
+                                        ldb as isize,
+                                        1,
+                                        0.0,
+                                        c.as_mut_ptr(),
+                                        cols as isize,
+                                        1,
+                                    )
+                                }
+                            }
                         }
                     }
                 },
                 &|| {},
                 samples.max(5),
                 0.2,
-            ) / layers as f64;
-            Row { shape: label.clone(), backend: String::new(), ms: t * 1e3, gflops: flops / t / 1e9 }
+            ) / (layers * reps) as f64;
+            rows.push(Row { shape: label.clone(), backend: name.into(), ms: t * 1e3, gflops: flops / t / 1e9 });
         };
-        let general = |b: &[f32], c: &mut [f32]| unsafe {
-            f32::gemm_raw(m, k, cols, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), cols as isize, 1, 0.0, c.as_mut_ptr(), cols as isize, 1)
-        };
-        rows.push(Row { backend: "cpu, general GEMM (gemm crate), 1 thread".into(), ..time(&general) });
-        let few = |b: &[f32], c: &mut [f32]| unsafe {
-            assert!(gemm_rows_f32(m, k, cols, a.as_ptr(), k, b.as_ptr(), cols, c.as_mut_ptr(), cols), "no few-rows kernel on this CPU");
-        };
-        let mut probe = vec![0.0f32; m * cols];
-        if unsafe { gemm_rows_f32(m, k, cols, a.as_ptr(), k, w.as_ptr(), cols, probe.as_mut_ptr(), cols) } {
-            rows.push(Row { backend: "cpu, few-rows step kernel, 1 thread".into(), ..time(&few) });
-        }
+        time("cpu, weights strided [H][4H], 1 thread", &|l, c0| l * k * n + c0, n);
+        time("cpu, weights packed [H][64] per product, 1 thread", &|l, c0| (l * n + c0) * k, cols);
     }
     rows
 }

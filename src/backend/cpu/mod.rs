@@ -8,7 +8,6 @@
 
 mod losses;
 mod rnn;
-pub mod rows_gemm;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};

@@ -318,16 +318,21 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
             unsafe {
-                T::gemm_rows(
+                T::gemm_raw(
                     b,
                     h,
                     nc,
+                    T::ONE,
                     h_prev.as_ptr(),
-                    h,
+                    h as isize,
+                    1,
                     panel[(k * n + c0) * h..].as_ptr(),
-                    nc,
+                    nc as isize,
+                    1,
+                    T::ZERO,
                     a[k * n + c0..].as_mut_ptr(),
-                    wd * n,
+                    (wd * n) as isize,
+                    1,
                 );
             }
         }
@@ -556,7 +561,22 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: R
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
             unsafe {
-                T::gemm_rows(b, gh, nc, src.as_ptr(), gh, panel[c0 * gh..].as_ptr(), nc, dh[c0..].as_mut_ptr(), n);
+                T::gemm_raw(
+                    b,
+                    gh,
+                    nc,
+                    T::ONE,
+                    src.as_ptr(),
+                    gh as isize,
+                    1,
+                    panel[c0 * gh..].as_ptr(),
+                    nc as isize,
+                    1,
+                    T::ZERO,
+                    dh[c0..].as_mut_ptr(),
+                    n as isize,
+                    1,
+                );
             }
         }
     } else {
