@@ -14,7 +14,12 @@ var<immediate> p: Params;
 
 override WG: u32 = 64u;
 
-// One invocation per (module, column); rows are summed in order, as the CPU reference does.
+// Rows are summed per block of this many, then the blocks' sums: one running f32 sum over 2000
+// rows (T·B) had a relative error near 1e-6 (each addition rounds at the size of the partial sum),
+// blocks cut it about 3x. The CPU reference sums in f64.
+const SUM_BLOCK: u32 = 64u;
+
+// One invocation per (module, column).
 @compute @workgroup_size(WG, 1, 1)
 fn sum_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     let c = gid.x;
@@ -25,15 +30,19 @@ fn sum_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     let has_mask = (p.flags & 4u) != 0u;
     var s = 0.0;
     var w = 0.0;
-    for (var r = 0u; r < p.rows; r = r + 1u) {
-        let x = X[p.x_off + (md * p.rows + r) * p.cols + c];
-        if (has_mask) {
-            let mr = Mask[p.mask_off + r];
-            s = s + mr * x;
-            w = w + mr;
-        } else {
-            s = s + x;
+    for (var r0 = 0u; r0 < p.rows; r0 = r0 + SUM_BLOCK) {
+        var bs = 0.0;
+        for (var r = r0; r < min(r0 + SUM_BLOCK, p.rows); r = r + 1u) {
+            let x = X[p.x_off + (md * p.rows + r) * p.cols + c];
+            if (has_mask) {
+                let mr = Mask[p.mask_off + r];
+                bs = bs + mr * x;
+                w = w + mr;
+            } else {
+                bs = bs + x;
+            }
         }
+        s = s + bs;
     }
     if ((p.flags & 1u) != 0u) {
         if (!has_mask) {
