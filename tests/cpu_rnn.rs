@@ -158,7 +158,9 @@ fn batched_products_are_bit_identical_to_one_module() {
     use rocp_gpu::backend::{Act, Gemm};
     let mut rng = Rng::fresh("cpu gemm modules");
     let m_mod = 3;
-    for (rows, k, n) in [(100, 33, 64), (2010, 64, 64), (300, 256, 256)] {
+    // serial (under 32M multiply-adds in all), whole modules on the threads (2010x64x100: 3 x
+    // 12.9M), cut across the threads (300x256x256: 19.7M a module)
+    for (rows, k, n) in [(100, 33, 64), (2010, 64, 64), (2010, 64, 100), (300, 256, 256)] {
         let av = rng.vec(m_mod * rows * k);
         let bv = rng.vec(m_mod * k * n);
         let biasv = rng.vec(m_mod * n);

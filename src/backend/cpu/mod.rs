@@ -350,9 +350,12 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         };
         let outs = &mut od[out.offset..out.offset + geo.modules * m * n];
         // Several modules (seeds, twin critics) too small to be threaded one by one: whole
-        // modules on the pool's threads, each computed exactly as alone.
+        // modules on the pool's threads, each computed exactly as alone. From 32M multiply-adds
+        // in all: below, waking a sleeping worker costs about what it saves. The small networks'
+        // twin critics (2 x 8M) took the most wake-ups of a small RSAC update on 2 threads;
+        // serial, the update went from 13.0 to 12.4 ms (medians of 5-7 alternating runs).
         let work = geo.modules * m * n * k.max(1);
-        if geo.modules > 1 && m * n > 0 && !super::scalar::gemm_threaded(m, n, k) && work >= 1 << 20 {
+        if geo.modules > 1 && m * n > 0 && !super::scalar::gemm_threaded(m, n, k) && work >= 1 << 25 {
             outs.par_chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
         } else if m * n > 0 {
             outs.chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
