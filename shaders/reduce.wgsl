@@ -15,8 +15,8 @@ var<immediate> p: Params;
 override WG: u32 = 64u;
 
 // Rows are summed per block of this many, then the blocks' sums: one running f32 sum over 2000
-// rows (T·B) had a relative error near 1e-6 (each addition rounds at the size of the partial sum),
-// blocks cut it about 3x. The CPU reference sums in f64.
+// rows (T·B) had a relative error near 8e-7 (each addition rounds at the size of the partial sum),
+// blocks cut it to about 2e-7 (numpy, same order of additions). The CPU reference sums in f64.
 const SUM_BLOCK: u32 = 64u;
 
 // One invocation per (module, column).

@@ -23,6 +23,11 @@ pub struct Row {
     pub gflops: f64,
 }
 
+/// `len` deterministic values in [-0.05, 0.05) (phase `s`).
+fn fill(len: usize, s: f32) -> Vec<f32> {
+    (0..len).map(|i| ((i as f32 * 0.618 + s).fract() - 0.5) * 0.1).collect()
+}
+
 fn time_gemm<B: Backend<Elem = f32>>(
     be: &B,
     sync: &dyn Fn(),
@@ -34,8 +39,6 @@ fn time_gemm<B: Backend<Elem = f32>>(
     samples: usize,
 ) -> f64 {
     let ma = if shared { 1 } else { modules };
-    let fill =
-        |len: usize, s: f32| -> Vec<f32> { (0..len).map(|i| ((i as f32 * 0.618 + s).fract() - 0.5) * 0.1).collect() };
     let a = be.from_host(&fill(ma * m * k, 0.1), &[ma, m, k]);
     let b = be.from_host(&fill(modules * k * n, 0.3), &[modules, k, n]);
     let c = be.zeros(&[modules, m, n]);
@@ -100,8 +103,7 @@ pub fn step_products(samples: usize) -> Vec<Row> {
     let mut rows = Vec::new();
     for (k, layers) in [(256usize, 1usize), (256, 4), (64, 1)] {
         let n = 4 * k;
-        let a: Vec<f32> = (0..m * k).map(|i| ((i as f32 * 0.618).fract() - 0.5) * 0.1).collect();
-        let w: Vec<f32> = (0..layers * k * n).map(|i| ((i as f32 * 0.377).fract() - 0.5) * 0.1).collect();
+        let (a, w) = (fill(m * k, 0.1), fill(layers * k * n, 0.3));
         let mut c = vec![0.0f32; m * cols];
         let kib = layers * k * n * 4 / 1024;
         let label = format!("step product {m}x{k}x{n}, {kib} KiB");

@@ -304,13 +304,6 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
     // SAFETY (every `get`, `get_mut` below): this task alone writes `units` of module md at
     // step t+1; step t is only read.
     let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
-    // The input projection of this step was computed for the whole unroll before it (MBs):
-    // ask for this task's rows now, so that they come to L2 while the products run.
-    for r in 0..b {
-        for k in 0..g {
-            prefetch_l2(&ctx.xp[((md * tt + t) * b + r) * gh + k * h + j0..][..n]);
-        }
-    }
     // this task's panel: a [H][nc] matrix per gate and GEMM_COLS columns (`Pack::Forward`)
     let panel = &ctx.wt[md * h * gh + j0 * gh..][..h * g * n];
     for k in 0..g {
@@ -371,21 +364,6 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
             }
         }
     }
-}
-
-/// Asks for `v`'s cache lines to be brought to L2 (a hint: no effect off x86-64).
-#[inline(always)]
-fn prefetch_l2<T>(v: &[T]) {
-    #[cfg(target_arch = "x86_64")]
-    for line in (0..std::mem::size_of_val(v)).step_by(64) {
-        // SAFETY: a prefetch only hints, and the address is inside `v`
-        unsafe {
-            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
-            _mm_prefetch::<_MM_HINT_T1>((v.as_ptr() as *const i8).add(line));
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = v;
 }
 
 // The gate loops take their slices as separate arguments: `&mut` arguments tell the compiler
