@@ -636,10 +636,17 @@ impl<B: Backend> Agent<B> {
             Encoder::PerNetwork => Self::summaries(be, self.critic_enc.as_ref().unwrap(), false, obs_q, t, b, true),
             Encoder::Shared => Self::summaries(be, self.shared.as_ref().unwrap(), false, obs, t, b, true),
         };
+        // TD3 steps its actor (and the targets) every policy_delay updates: the actor's own
+        // summaries are needed then, and by SAC for its next actions, never otherwise
+        let delayed_step = rule != Rule::Td3 || (self.updates + 1).is_multiple_of(cfg.policy_delay.max(1));
+        let actor_steps = train_actor && delayed_step;
         let h_pi = match enc_kind {
             Encoder::None => obs.clone(),
-            Encoder::PerNetwork => Self::summaries(be, self.actor_enc.as_ref().unwrap(), false, obs, t, b, true),
-            Encoder::Shared => h_q.clone(), // detached: the actor never trains the shared summarizer
+            Encoder::PerNetwork if actor_steps || rule == Rule::Sac => {
+                Self::summaries(be, self.actor_enc.as_ref().unwrap(), false, obs, t, b, true)
+            }
+            Encoder::PerNetwork => obs.clone(), // unused this update
+            Encoder::Shared => h_q.clone(),     // detached: the actor never trains the shared summarizer
         };
         let h_q_targ = match enc_kind {
             Encoder::None => obs.clone(),
@@ -696,8 +703,7 @@ impl<B: Backend> Agent<B> {
         self.updates += 1;
 
         // 4. actor (TD3: every policy_delay updates), and 5. SAC's temperature
-        let delayed_step = rule != Rule::Td3 || self.updates.is_multiple_of(cfg.policy_delay.max(1));
-        if train_actor && delayed_step {
+        if actor_steps {
             self.actor_step(be, &sh, &h_q, &h_pi, &bt, t, b);
         }
 

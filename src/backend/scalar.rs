@@ -49,6 +49,15 @@ pub trait Scalar:
     fn sigmoid(self) -> Self {
         Self::ONE / (Self::ONE + (-self).act_exp())
     }
+    /// `act_exp` and `act_tanh` with their polynomials in fused multiply-adds (f32; f64 is
+    /// unchanged): about 30 % faster, as accurate, other rounding. Only for code compiled with
+    /// FMA (elsewhere each one is a libm call): the recurrent gate loops' AVX2 and AVX-512 copies.
+    fn act_exp_fma(self) -> Self;
+    fn act_tanh_fma(self) -> Self;
+    #[inline(always)]
+    fn sigmoid_fma(self) -> Self {
+        Self::ONE / (Self::ONE + (-self).act_exp_fma())
+    }
     /// `C = alpha·A·B + beta·C` with arbitrary strides (row-major `m×k` times `k×n`).
     ///
     /// # Safety
@@ -74,7 +83,7 @@ pub trait Scalar:
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $name:expr, $exp:path, $tanh:path) => {
+    ($t:ty, $name:expr, $exp:path, $tanh:path, $exp_fma:path, $tanh_fma:path) => {
         impl Scalar for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -101,6 +110,14 @@ macro_rules! impl_scalar {
             #[inline(always)]
             fn act_tanh(self) -> Self {
                 $tanh(self)
+            }
+            #[inline(always)]
+            fn act_exp_fma(self) -> Self {
+                $exp_fma(self)
+            }
+            #[inline(always)]
+            fn act_tanh_fma(self) -> Self {
+                $tanh_fma(self)
             }
             fn sqrt(self) -> Self {
                 <$t>::sqrt(self)
@@ -150,13 +167,43 @@ pub fn gemm_threaded(m: usize, n: usize, k: usize) -> bool {
     m >= 64 && m * n * k >= 1 << 24
 }
 
-impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32);
-impl_scalar!(f64, "f64", f64::exp, f64::tanh);
+impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, fast_exp_f32_fma, fast_tanh_f32_fma);
+impl_scalar!(f64, "f64", f64::exp, f64::tanh, f64::exp, f64::tanh);
+
+/// `a·b + c`, fused in one rounding (`FMA`) or two.
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+#[inline(always)]
+pub fn fast_exp_f32(x: f32) -> f32 {
+    exp_f32::<false>(x)
+}
+
+#[inline(always)]
+pub fn fast_exp_f32_fma(x: f32) -> f32 {
+    exp_f32::<true>(x)
+}
+
+#[inline(always)]
+pub fn fast_tanh_f32(x: f32) -> f32 {
+    tanh_f32::<false>(x)
+}
+
+#[inline(always)]
+pub fn fast_tanh_f32_fma(x: f32) -> f32 {
+    tanh_f32::<true>(x)
+}
 
 /// Cephes-style `expf`: x = n·ln2 + r, |r| ≤ ln2/2, degree-6 polynomial for e^r, 2^n from the
 /// exponent bits. Round-to-nearest by the 1.5·2^23 trick so the loop vectorises without SSE4.1.
 #[inline(always)]
-pub fn fast_exp_f32(x: f32) -> f32 {
+fn exp_f32<const FMA: bool>(x: f32) -> f32 {
     // NaN fails both comparisons and passes through
     let x = if x > 88.0 {
         88.0
@@ -166,16 +213,14 @@ pub fn fast_exp_f32(x: f32) -> f32 {
         x
     };
     const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23
-    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let shifted = madd::<FMA>(x, std::f32::consts::LOG2_E, MAGIC);
     let n = shifted - MAGIC;
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let r = madd::<FMA>(n, 2.121_944_4e-4, madd::<FMA>(n, -0.693_359_4, x));
     let mut p = 1.987_569_2e-4f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 0.166_666_65;
-    p = p * r + 0.5;
-    let e = p * r * r + r + 1.0;
+    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
+        p = madd::<FMA>(p, r, c);
+    }
+    let e = madd::<FMA>(p * r, r, r) + 1.0;
     // 2^n: `shifted`'s mantissa holds n + 2^22 (MAGIC's own mantissa bit), so integer
     // arithmetic on its bits gives the exponent field; unlike `n as i32`, this vectorises.
     let bits = shifted.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127) << 23;
@@ -186,16 +231,15 @@ pub fn fast_exp_f32(x: f32) -> f32 {
 /// (relative error up to 1e-5 near 0), the odd Taylor series to x^11 (relative error < 1e-7).
 /// Both are computed and one selected, so the loops calling it still vectorise.
 #[inline(always)]
-pub fn fast_tanh_f32(x: f32) -> f32 {
+fn tanh_f32<const FMA: bool>(x: f32) -> f32 {
     let a = x.abs();
-    let big = 1.0 - 2.0 / (fast_exp_f32(2.0 * a) + 1.0);
+    let big = 1.0 - 2.0 / (exp_f32::<FMA>(2.0 * a) + 1.0);
     let a2 = a * a;
     let mut p = -1_382.0 / 155_925.0f32;
-    p = p * a2 + 62.0 / 2_835.0;
-    p = p * a2 - 17.0 / 315.0;
-    p = p * a2 + 2.0 / 15.0;
-    p = p * a2 - 1.0 / 3.0;
-    let small = a + a * a2 * p;
+    for c in [62.0 / 2_835.0, -17.0 / 315.0, 2.0 / 15.0, -1.0 / 3.0] {
+        p = madd::<FMA>(p, a2, c);
+    }
+    let small = madd::<FMA>(a * a2, p, a);
     let t = if a < 0.4 { small } else { big };
     if x < 0.0 {
         -t
@@ -212,6 +256,16 @@ mod tests {
 
     #[test]
     fn fast_activations_are_accurate() {
+        check_activations(fast_exp_f32, fast_tanh_f32);
+    }
+
+    /// The fused forms, run here through a libm `fmaf` where the test binary lacks FMA.
+    #[test]
+    fn fused_activations_are_accurate() {
+        check_activations(fast_exp_f32_fma, fast_tanh_f32_fma);
+    }
+
+    fn check_activations(fast_exp_f32: fn(f32) -> f32, fast_tanh_f32: fn(f32) -> f32) {
         let mut worst_exp = 0.0f64;
         let mut worst_tanh = 0.0f64;
         let mut x = -87.0f32;

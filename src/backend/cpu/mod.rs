@@ -162,37 +162,46 @@ impl<T: Scalar> CpuBackend<T> {
         let mut data = old.unwrap_or_else(|| vec![T::ZERO; src.len()]);
         assert_eq!(data.len(), modules * rows * cols, "packed: weights of {modules} modules of {rows}x{cols}");
         let h = cols;
-        data.par_chunks_mut(rows * cols).enumerate().for_each(|(md, dm)| {
+        // block `blk` of module `md`, units j0.., is rows·n long (n = its width)
+        let fill = |md: usize, blk: usize, d: &mut [T]| {
             let s = &src[md * rows * cols..][..rows * cols];
-            // block j0.. is rows·n long (n = its width)
-            dm.par_chunks_mut(rows * block).enumerate().for_each(|(blk, d)| {
-                let (j0, n) = (blk * block, d.len() / rows);
-                for c0 in (0..n).step_by(GEMM_COLS) {
-                    let nc = GEMM_COLS.min(n - c0);
-                    match pack {
-                        Pack::Backward => {
-                            let d = &mut d[c0 * rows..][..rows * nc];
-                            for (r, d) in d.chunks_exact_mut(nc).enumerate() {
-                                d.copy_from_slice(&s[r * h + j0 + c0..][..nc]);
-                            }
+            let (j0, n) = (blk * block, d.len() / rows);
+            for c0 in (0..n).step_by(GEMM_COLS) {
+                let nc = GEMM_COLS.min(n - c0);
+                match pack {
+                    Pack::Backward => {
+                        let d = &mut d[c0 * rows..][..rows * nc];
+                        for (r, d) in d.chunks_exact_mut(nc).enumerate() {
+                            d.copy_from_slice(&s[r * h + j0 + c0..][..nc]);
                         }
-                        Pack::Forward(g) => {
-                            for gi in 0..g {
-                                let d = &mut d[(gi * n + c0) * h..][..h * nc];
-                                // 16 source rows (units) at a time, read along k while they stay in L1
-                                for u0 in (0..nc).step_by(16) {
-                                    for k in 0..h {
-                                        for u in u0..(u0 + 16).min(nc) {
-                                            d[k * nc + u] = s[(gi * h + j0 + c0 + u) * h + k];
-                                        }
+                    }
+                    Pack::Forward(g) => {
+                        for gi in 0..g {
+                            let d = &mut d[(gi * n + c0) * h..][..h * nc];
+                            // 16 source rows (units) at a time, read along k while they stay in L1
+                            for u0 in (0..nc).step_by(16) {
+                                for k in 0..h {
+                                    for u in u0..(u0 + 16).min(nc) {
+                                        d[k * nc + u] = s[(gi * h + j0 + c0 + u) * h + k];
                                     }
                                 }
                             }
                         }
                     }
                 }
-            })
-        });
+            }
+        };
+        // a small network's weights (tens of KiB) are packed here: handing microseconds of work
+        // to the pool only wakes its threads (end to end, within this VM's noise)
+        if data.len() >= PACK_PAR {
+            data.par_chunks_mut(rows * cols)
+                .enumerate()
+                .for_each(|(md, dm)| dm.par_chunks_mut(rows * block).enumerate().for_each(|(blk, d)| fill(md, blk, d)));
+        } else {
+            for (md, dm) in data.chunks_mut(rows * cols).enumerate() {
+                dm.chunks_mut(rows * block).enumerate().for_each(|(blk, d)| fill(md, blk, d));
+            }
+        }
         let data = Arc::new(data);
         let mut cache = self.packed.lock().unwrap();
         cache.insert(0, Packed { key, stamp, data: data.clone() });
@@ -200,6 +209,10 @@ impl<T: Scalar> CpuBackend<T> {
         data
     }
 }
+
+/// Recurrent weights from this many values are packed on the pool's threads (one 2x256 LSTM
+/// layer: 262k).
+const PACK_PAR: usize = 1 << 16;
 
 /// Elementwise ops from this many values run on the pool's threads, in chunks of
 /// `ELEMENTWISE_CHUNK` (several seeds' activations: 10 modules x 2000 rows x 64).

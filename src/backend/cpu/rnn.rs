@@ -209,10 +209,11 @@ impl Drop for SetOnDrop<'_> {
     }
 }
 
-/// Defines `$name` with the arguments of `$body` (an `#[inline(always)]` fn), which calls a copy
-/// of `$body` compiled for AVX-512 or AVX2+FMA when the CPU has them: the activations' exp
-/// polynomial then runs 16 or 8 lanes wide (the portable x86-64 build has SSE2 only). Results
-/// are the same on every path, since Rust never fuses `a·b + c` by itself.
+/// Defines `$name` with the arguments of `$body` (an `#[inline(always)]` fn generic over `T`
+/// and `FMA`), which calls a copy of `$body` compiled for AVX-512 or AVX2+FMA when the CPU has
+/// them: the activations then run 16 or 8 lanes wide (the portable x86-64 build has SSE2 only)
+/// with their polynomials in fused multiply-adds. Results are the same on both x86 copies; the
+/// portable one (no FMA) rounds the activations differently, within their 2 ulp.
 macro_rules! multiversion {
     (fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
         fn $name<T: Scalar>($($arg: $ty),*) {
@@ -220,11 +221,11 @@ macro_rules! multiversion {
             {
                 #[target_feature(enable = "avx512f,avx2,fma")]
                 fn avx512<T: Scalar>($($arg: $ty),*) {
-                    $body($($arg),*)
+                    $body::<T, true>($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2<T: Scalar>($($arg: $ty),*) {
-                    $body($($arg),*)
+                    $body::<T, true>($($arg),*)
                 }
                 if std::is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU has the features `avx512` was compiled for.
@@ -235,7 +236,8 @@ macro_rules! multiversion {
                     return unsafe { avx2($($arg),*) };
                 }
             }
-            $body($($arg),*)
+            // aarch64 always has FMA
+            $body::<T, { cfg!(any(target_arch = "aarch64", target_feature = "fma")) }>($($arg),*)
         }
     };
 }
@@ -293,7 +295,13 @@ multiversion!(fn forward_task(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Rang
 
 /// Units `units` of module `md` at step `t`.
 #[inline(always)]
-fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) {
+fn forward_task_body<T: Scalar, const FMA: bool>(
+    ctx: &Fwd<'_, T>,
+    t: usize,
+    md: usize,
+    units: Range<usize>,
+    scratch: &mut [T],
+) {
     let s = ctx.s;
     let (tt, b, h, gh, g, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.gates(), s.cell.cache_width());
     let (j0, n) = (units.start, units.len());
@@ -345,7 +353,7 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
                 let (af, rest) = rest.split_at_mut(n);
                 let (ag, ao) = rest.split_at_mut(n);
                 let (x, bias) = ([x(0), x(1), x(2), x(3)], [bias(0), bias(1), bias(2), bias(3)]);
-                lstm_units(ai, af, ag, ao, x, bias, c_prev, c_next, hn);
+                lstm_units::<T, FMA>(ai, af, ag, ao, x, bias, c_prev, c_next, hn);
             }
             Cell::Gru => {
                 let hp = &h_prev[r * h + j0..][..n];
@@ -353,9 +361,9 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
                 let (az, rest) = rest.split_at_mut(n);
                 let (an, a_rec) = rest.split_at_mut(n);
                 let (x, bias) = ([x(0), x(1), x(2)], [bias(0), bias(1), bias(2)]);
-                gru_units(ar_, az, an, a_rec, x, bias, hp, hn);
+                gru_units::<T, FMA>(ar_, az, an, a_rec, x, bias, hp, hn);
             }
-            Cell::Vrnn => vrnn_units(ar, x(0), bias(0), hn),
+            Cell::Vrnn => vrnn_units::<T, FMA>(ar, x(0), bias(0), hn),
         }
         if let Some(cache) = ctx.cache {
             let co = ((md * tt + t) * b + r) * cw * h + j0;
@@ -363,6 +371,25 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
                 unsafe { cache.get_mut(co + k * h, n) }.copy_from_slice(&ar[k * n..(k + 1) * n]);
             }
         }
+    }
+}
+
+/// The gates' activations: fused multiply-adds in the copies compiled with FMA (`multiversion!`).
+#[inline(always)]
+fn sigmoid<T: Scalar, const FMA: bool>(x: T) -> T {
+    if FMA {
+        x.sigmoid_fma()
+    } else {
+        x.sigmoid()
+    }
+}
+
+#[inline(always)]
+fn tanh<T: Scalar, const FMA: bool>(x: T) -> T {
+    if FMA {
+        x.act_tanh_fma()
+    } else {
+        x.act_tanh()
     }
 }
 
@@ -374,7 +401,7 @@ fn forward_task_body<T: Scalar>(ctx: &Fwd<'_, T>, t: usize, md: usize, units: Ra
 /// `x` and biases `bias` of the four gates, `c_prev` → `c`, output `h`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn lstm_units<T: Scalar>(
+fn lstm_units<T: Scalar, const FMA: bool>(
     ai: &mut [T],
     af: &mut [T],
     ag: &mut [T],
@@ -391,13 +418,13 @@ fn lstm_units<T: Scalar>(
     let [xi, xf, xg, xo] = x.map(|v| &v[..n]);
     let [bi, bf, bg, bo] = bias.map(|v| &v[..n]);
     for j in 0..n {
-        let i = (xi[j] + bi[j] + ai[j]).sigmoid();
-        let f = (xf[j] + bf[j] + af[j]).sigmoid();
-        let g = (xg[j] + bg[j] + ag[j]).act_tanh();
-        let o = (xo[j] + bo[j] + ao[j]).sigmoid();
+        let i = sigmoid::<T, FMA>(xi[j] + bi[j] + ai[j]);
+        let f = sigmoid::<T, FMA>(xf[j] + bf[j] + af[j]);
+        let g = tanh::<T, FMA>(xg[j] + bg[j] + ag[j]);
+        let o = sigmoid::<T, FMA>(xo[j] + bo[j] + ao[j]);
         let cj = f * c_prev[j] + i * g;
         c[j] = cj;
-        h[j] = o * cj.act_tanh();
+        h[j] = o * tanh::<T, FMA>(cj);
         (ai[j], af[j], ag[j], ao[j]) = (i, f, g, o);
     }
 }
@@ -406,7 +433,7 @@ fn lstm_units<T: Scalar>(
 /// `W_hn·h + b_hn` (PyTorch puts b_hn inside the reset product); `h_prev` → `h`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn gru_units<T: Scalar>(
+fn gru_units<T: Scalar, const FMA: bool>(
     ar: &mut [T],
     az: &mut [T],
     an: &mut [T],
@@ -421,21 +448,21 @@ fn gru_units<T: Scalar>(
     let [xr, xz, xn] = x.map(|v| &v[..n]);
     let [br, bz, bn] = bias.map(|v| &v[..n]);
     for j in 0..n {
-        let r = (xr[j] + br[j] + ar[j]).sigmoid();
-        let z = (xz[j] + bz[j] + az[j]).sigmoid();
+        let r = sigmoid::<T, FMA>(xr[j] + br[j] + ar[j]);
+        let z = sigmoid::<T, FMA>(xz[j] + bz[j] + az[j]);
         let rec = bn[j] + an[j];
-        let nn = (xn[j] + r * rec).act_tanh();
+        let nn = tanh::<T, FMA>(xn[j] + r * rec);
         h[j] = (T::ONE - z) * nn + z * h_prev[j];
         (ar[j], az[j], an[j], a_rec[j]) = (r, z, nn, rec);
     }
 }
 
 #[inline(always)]
-fn vrnn_units<T: Scalar>(a: &[T], x: &[T], bias: &[T], h: &mut [T]) {
+fn vrnn_units<T: Scalar, const FMA: bool>(a: &[T], x: &[T], bias: &[T], h: &mut [T]) {
     let n = h.len();
     let (a, x, bias) = (&a[..n], &x[..n], &bias[..n]);
     for j in 0..n {
-        h[j] = (x[j] + bias[j] + a[j]).act_tanh();
+        h[j] = tanh::<T, FMA>(x[j] + bias[j] + a[j]);
     }
 }
 
@@ -523,7 +550,13 @@ multiversion!(fn backward_task(ctx: &Bwd<'_, T>, t: usize, md: usize, units: Ran
 
 /// Units `units` of module `md` at step `t`.
 #[inline(always)]
-fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: Range<usize>, scratch: &mut [T]) {
+fn backward_task_body<T: Scalar, const FMA: bool>(
+    ctx: &Bwd<'_, T>,
+    t: usize,
+    md: usize,
+    units: Range<usize>,
+    scratch: &mut [T],
+) {
     let s = ctx.s;
     let (tt, b, h, gh, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.cache_width());
     let (j0, n) = (units.start, units.len());
@@ -575,7 +608,7 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: R
                 let cs = ctx.cs.unwrap();
                 let (c_prev, c) = (&cs[so..][..n], &cs[so + b * h..][..n]);
                 let gates = [gate(0), gate(1), gate(2), gate(3)];
-                lstm_grads(dh, mr, dh_out, gates, c_prev, c, carry, dx(0), dx(1), dx(2), dx(3));
+                lstm_grads::<T, FMA>(dh, mr, dh_out, gates, c_prev, c, carry, dx(0), dx(1), dx(2), dx(3));
             }
             Cell::Gru => {
                 let da = ctx.da.unwrap();
@@ -613,7 +646,7 @@ fn backward_task_body<T: Scalar>(ctx: &Bwd<'_, T>, t: usize, md: usize, units: R
 /// i, f, g, o; `carry` holds dc of the step after and becomes this step's.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn lstm_grads<T: Scalar>(
+fn lstm_grads<T: Scalar, const FMA: bool>(
     dh: &[T],
     mask: T,
     dh_out: &[T],
@@ -633,7 +666,7 @@ fn lstm_grads<T: Scalar>(
     for j in 0..n {
         let d = dh[j] + mask * dh_out[j];
         let (i, f, g, o) = (gi[j], gf[j], gg[j], go[j]);
-        let tc = c[j].act_tanh();
+        let tc = tanh::<T, FMA>(c[j]);
         let dc = carry[j] + d * o * (T::ONE - tc * tc);
         di[j] = dc * g * i * (T::ONE - i);
         df[j] = dc * c_prev[j] * f * (T::ONE - f);
