@@ -49,14 +49,15 @@ pub trait Scalar:
     fn sigmoid(self) -> Self {
         Self::ONE / (Self::ONE + (-self).act_exp())
     }
-    /// `act_exp` and `act_tanh` with their polynomials in fused multiply-adds (f32; f64 is
-    /// unchanged): about 30 % faster, as accurate, other rounding. Only for code compiled with
-    /// FMA (elsewhere each one is a libm call): the recurrent gate loops' AVX2 and AVX-512 copies.
-    fn act_exp_fma(self) -> Self;
-    fn act_tanh_fma(self) -> Self;
+    /// `act_exp`, `act_tanh` and `sigmoid` with, if `FMA`, their f32 polynomials in fused
+    /// multiply-adds (f64 is exact either way): about 30 % faster, as accurate, other rounding.
+    /// Only for code compiled with FMA (elsewhere each one is a libm call): the recurrent gate
+    /// loops' AVX2 and AVX-512 copies.
+    fn act_exp_in<const FMA: bool>(self) -> Self;
+    fn act_tanh_in<const FMA: bool>(self) -> Self;
     #[inline(always)]
-    fn sigmoid_fma(self) -> Self {
-        Self::ONE / (Self::ONE + (-self).act_exp_fma())
+    fn sigmoid_in<const FMA: bool>(self) -> Self {
+        Self::ONE / (Self::ONE + (-self).act_exp_in::<FMA>())
     }
     /// `C = alpha·A·B + beta·C` with arbitrary strides (row-major `m×k` times `k×n`).
     ///
@@ -83,7 +84,7 @@ pub trait Scalar:
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $name:expr, $exp:path, $tanh:path, $exp_fma:path, $tanh_fma:path) => {
+    ($t:ty, $name:expr, $exp:path, $tanh:path, $exp_in:ident, $tanh_in:ident) => {
         impl Scalar for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -112,12 +113,12 @@ macro_rules! impl_scalar {
                 $tanh(self)
             }
             #[inline(always)]
-            fn act_exp_fma(self) -> Self {
-                $exp_fma(self)
+            fn act_exp_in<const FMA: bool>(self) -> Self {
+                $exp_in::<FMA>(self)
             }
             #[inline(always)]
-            fn act_tanh_fma(self) -> Self {
-                $tanh_fma(self)
+            fn act_tanh_in<const FMA: bool>(self) -> Self {
+                $tanh_in::<FMA>(self)
             }
             fn sqrt(self) -> Self {
                 <$t>::sqrt(self)
@@ -167,8 +168,18 @@ pub fn gemm_threaded(m: usize, n: usize, k: usize) -> bool {
     m >= 64 && m * n * k >= 1 << 24
 }
 
-impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, fast_exp_f32_fma, fast_tanh_f32_fma);
-impl_scalar!(f64, "f64", f64::exp, f64::tanh, f64::exp, f64::tanh);
+impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, exp_f32, tanh_f32);
+impl_scalar!(f64, "f64", f64::exp, f64::tanh, exact_exp, exact_tanh);
+
+#[inline(always)]
+fn exact_exp<const FMA: bool>(x: f64) -> f64 {
+    x.exp()
+}
+
+#[inline(always)]
+fn exact_tanh<const FMA: bool>(x: f64) -> f64 {
+    x.tanh()
+}
 
 /// `a·b + c`, fused in one rounding (`FMA`) or two.
 #[inline(always)]
@@ -186,24 +197,14 @@ pub fn fast_exp_f32(x: f32) -> f32 {
 }
 
 #[inline(always)]
-pub fn fast_exp_f32_fma(x: f32) -> f32 {
-    exp_f32::<true>(x)
-}
-
-#[inline(always)]
 pub fn fast_tanh_f32(x: f32) -> f32 {
     tanh_f32::<false>(x)
-}
-
-#[inline(always)]
-pub fn fast_tanh_f32_fma(x: f32) -> f32 {
-    tanh_f32::<true>(x)
 }
 
 /// Cephes-style `expf`: x = n·ln2 + r, |r| ≤ ln2/2, degree-6 polynomial for e^r, 2^n from the
 /// exponent bits. Round-to-nearest by the 1.5·2^23 trick so the loop vectorises without SSE4.1.
 #[inline(always)]
-fn exp_f32<const FMA: bool>(x: f32) -> f32 {
+pub fn exp_f32<const FMA: bool>(x: f32) -> f32 {
     // NaN fails both comparisons and passes through
     let x = if x > 88.0 {
         88.0
@@ -231,7 +232,7 @@ fn exp_f32<const FMA: bool>(x: f32) -> f32 {
 /// (relative error up to 1e-5 near 0), the odd Taylor series to x^11 (relative error < 1e-7).
 /// Both are computed and one selected, so the loops calling it still vectorise.
 #[inline(always)]
-fn tanh_f32<const FMA: bool>(x: f32) -> f32 {
+pub fn tanh_f32<const FMA: bool>(x: f32) -> f32 {
     let a = x.abs();
     let big = 1.0 - 2.0 / (exp_f32::<FMA>(2.0 * a) + 1.0);
     let a2 = a * a;
@@ -262,7 +263,7 @@ mod tests {
     /// The fused forms, run here through a libm `fmaf` where the test binary lacks FMA.
     #[test]
     fn fused_activations_are_accurate() {
-        check_activations(fast_exp_f32_fma, fast_tanh_f32_fma);
+        check_activations(exp_f32::<true>, tanh_f32::<true>);
     }
 
     fn check_activations(fast_exp_f32: fn(f32) -> f32, fast_tanh_f32: fn(f32) -> f32) {

@@ -374,25 +374,6 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     }
 }
 
-/// The gates' activations: fused multiply-adds in the copies compiled with FMA (`multiversion!`).
-#[inline(always)]
-fn sigmoid<T: Scalar, const FMA: bool>(x: T) -> T {
-    if FMA {
-        x.sigmoid_fma()
-    } else {
-        x.sigmoid()
-    }
-}
-
-#[inline(always)]
-fn tanh<T: Scalar, const FMA: bool>(x: T) -> T {
-    if FMA {
-        x.act_tanh_fma()
-    } else {
-        x.act_tanh()
-    }
-}
-
 // The gate loops take their slices as separate arguments: `&mut` arguments tell the compiler
 // that nothing overlaps, which it needs to vectorise loops over this many pointers (also once
 // inlined).
@@ -418,13 +399,13 @@ fn lstm_units<T: Scalar, const FMA: bool>(
     let [xi, xf, xg, xo] = x.map(|v| &v[..n]);
     let [bi, bf, bg, bo] = bias.map(|v| &v[..n]);
     for j in 0..n {
-        let i = sigmoid::<T, FMA>(xi[j] + bi[j] + ai[j]);
-        let f = sigmoid::<T, FMA>(xf[j] + bf[j] + af[j]);
-        let g = tanh::<T, FMA>(xg[j] + bg[j] + ag[j]);
-        let o = sigmoid::<T, FMA>(xo[j] + bo[j] + ao[j]);
+        let i = T::sigmoid_in::<FMA>(xi[j] + bi[j] + ai[j]);
+        let f = T::sigmoid_in::<FMA>(xf[j] + bf[j] + af[j]);
+        let g = T::act_tanh_in::<FMA>(xg[j] + bg[j] + ag[j]);
+        let o = T::sigmoid_in::<FMA>(xo[j] + bo[j] + ao[j]);
         let cj = f * c_prev[j] + i * g;
         c[j] = cj;
-        h[j] = o * tanh::<T, FMA>(cj);
+        h[j] = o * T::act_tanh_in::<FMA>(cj);
         (ai[j], af[j], ag[j], ao[j]) = (i, f, g, o);
     }
 }
@@ -448,10 +429,10 @@ fn gru_units<T: Scalar, const FMA: bool>(
     let [xr, xz, xn] = x.map(|v| &v[..n]);
     let [br, bz, bn] = bias.map(|v| &v[..n]);
     for j in 0..n {
-        let r = sigmoid::<T, FMA>(xr[j] + br[j] + ar[j]);
-        let z = sigmoid::<T, FMA>(xz[j] + bz[j] + az[j]);
+        let r = T::sigmoid_in::<FMA>(xr[j] + br[j] + ar[j]);
+        let z = T::sigmoid_in::<FMA>(xz[j] + bz[j] + az[j]);
         let rec = bn[j] + an[j];
-        let nn = tanh::<T, FMA>(xn[j] + r * rec);
+        let nn = T::act_tanh_in::<FMA>(xn[j] + r * rec);
         h[j] = (T::ONE - z) * nn + z * h_prev[j];
         (ar[j], az[j], an[j], a_rec[j]) = (r, z, nn, rec);
     }
@@ -462,7 +443,7 @@ fn vrnn_units<T: Scalar, const FMA: bool>(a: &[T], x: &[T], bias: &[T], h: &mut 
     let n = h.len();
     let (a, x, bias) = (&a[..n], &x[..n], &bias[..n]);
     for j in 0..n {
-        h[j] = tanh::<T, FMA>(x[j] + bias[j] + a[j]);
+        h[j] = T::act_tanh_in::<FMA>(x[j] + bias[j] + a[j]);
     }
 }
 
@@ -666,7 +647,7 @@ fn lstm_grads<T: Scalar, const FMA: bool>(
     for j in 0..n {
         let d = dh[j] + mask * dh_out[j];
         let (i, f, g, o) = (gi[j], gf[j], gg[j], go[j]);
-        let tc = tanh::<T, FMA>(c[j]);
+        let tc = T::act_tanh_in::<FMA>(c[j]);
         let dc = carry[j] + d * o * (T::ONE - tc * tc);
         di[j] = dc * g * i * (T::ONE - i);
         df[j] = dc * c_prev[j] * f * (T::ONE - f);
