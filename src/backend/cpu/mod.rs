@@ -8,6 +8,9 @@
 
 mod losses;
 mod rnn;
+// the f32 AVX-512 gate loops (unused on other architectures)
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+mod simd;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};

@@ -3,11 +3,11 @@
 //!
 //! Each step is cut into tasks of (module, block of hidden units): a task does the recurrent
 //! product of its units with the GEMM, then their gate math as plain loops over units, in the
-//! same order as the shader. With several threads, each has the same share of every step's
-//! tasks (its weights stay in its cache) and takes over the others' when they are late; a step
-//! starts when the previous one's tasks are all done. Tasks write disjoint units, and nothing a
-//! task writes is read by another task of the same step: that is what makes the shared buffers
-//! below sound.
+//! same order as the shader (in f32 on AVX-512: the same loops hand-vectorised, `simd`). With
+//! several threads, each has the same share of every step's tasks (its weights stay in its
+//! cache) and takes over the others' when they are late; a step starts when the previous one's
+//! tasks are all done. Tasks write disjoint units, and nothing a task writes is read by another
+//! task of the same step: that is what makes the shared buffers below sound.
 //!
 //! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh, the backward product `da·W_hh`
 //! a copy of W_hh, both packed per task (`CpuBackend::packed`, cached by the backend until the
@@ -17,7 +17,7 @@
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
-use super::{CpuBackend, CpuTensor, Pack, Scalar, GEMM_COLS};
+use super::{simd, CpuBackend, CpuTensor, Pack, Scalar, GEMM_COLS};
 use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape, TensorView};
 
 /// A buffer the step threads share (see the module note for why this is sound).
@@ -212,8 +212,8 @@ impl Drop for SetOnDrop<'_> {
 /// Defines `$name` with the arguments of `$body` (an `#[inline(always)]` fn generic over `T`
 /// and `FMA`), which calls a copy of `$body` compiled for AVX-512 or AVX2+FMA when the CPU has
 /// them: the activations then run 16 or 8 lanes wide (the portable x86-64 build has SSE2 only)
-/// with their polynomials in fused multiply-adds. Results are the same on both x86 copies; the
-/// portable one (no FMA) rounds the activations differently, within their 2 ulp.
+/// with their polynomials in fused multiply-adds. In f32 on AVX-512 the gate loops hand over to
+/// the kernels of `simd`; each copy rounds the activations its own way, within 3 ulp.
 macro_rules! multiversion {
     (fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
         fn $name<T: Scalar>($($arg: $ty),*) {
@@ -312,6 +312,24 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     // SAFETY (every `get`, `get_mut` below): this task alone writes `units` of module md at
     // step t+1; step t is only read.
     let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
+    // This step's input projections of this task's units, into L2 while the products run:
+    // each row's are one 4 KiB page, which the hardware prefetchers do not run ahead into
+    // (twin critics: 3 % off the forward, 1 % off the RSAC update; measured in session 8).
+    #[cfg(target_arch = "x86_64")]
+    {
+        let line = 64 / std::mem::size_of::<T>();
+        for r in 0..b {
+            for k in 0..g {
+                let row = &ctx.xp[((md * tt + t) * b + r) * gh + k * h + j0..][..n];
+                for j in (0..n).step_by(line) {
+                    // SAFETY: a prefetch has no effect on memory
+                    unsafe {
+                        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(row[j..].as_ptr().cast())
+                    };
+                }
+            }
+        }
+    }
     // this task's panel: a [H][nc] matrix per gate and GEMM_COLS columns (`Pack::Forward`)
     let panel = &ctx.wt[md * h * gh + j0 * gh..][..h * g * n];
     for k in 0..g {
@@ -393,6 +411,13 @@ fn lstm_units<T: Scalar, const FMA: bool>(
     c: &mut [T],
     h: &mut [T],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if simd::is_f32::<T>() && simd::available() {
+        let (r, w) = (simd::f32s::<T>, simd::f32s_mut::<T>);
+        // SAFETY: the CPU has AVX-512F; the slices' lengths are checked inside
+        unsafe { simd::lstm_units(w(ai), w(af), w(ag), w(ao), x.map(r), bias.map(r), r(c_prev), w(c), w(h)) };
+        return;
+    }
     let n = h.len();
     let (ai, af, ag, ao, c_prev, c) =
         (&mut ai[..n], &mut af[..n], &mut ag[..n], &mut ao[..n], &c_prev[..n], &mut c[..n]);
@@ -424,6 +449,13 @@ fn gru_units<T: Scalar, const FMA: bool>(
     h_prev: &[T],
     h: &mut [T],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if simd::is_f32::<T>() && simd::available() {
+        let (r, w) = (simd::f32s::<T>, simd::f32s_mut::<T>);
+        // SAFETY: as in `lstm_units`
+        unsafe { simd::gru_units(w(ar), w(az), w(an), w(a_rec), x.map(r), bias.map(r), r(h_prev), w(h)) };
+        return;
+    }
     let n = h.len();
     let (ar, az, an, a_rec, h_prev) = (&mut ar[..n], &mut az[..n], &mut an[..n], &mut a_rec[..n], &h_prev[..n]);
     let [xr, xz, xn] = x.map(|v| &v[..n]);
@@ -440,6 +472,13 @@ fn gru_units<T: Scalar, const FMA: bool>(
 
 #[inline(always)]
 fn vrnn_units<T: Scalar, const FMA: bool>(a: &[T], x: &[T], bias: &[T], h: &mut [T]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd::is_f32::<T>() && simd::available() {
+        let r = simd::f32s::<T>;
+        // SAFETY: as in `lstm_units`
+        unsafe { simd::vrnn_units(r(a), r(x), r(bias), simd::f32s_mut(h)) };
+        return;
+    }
     let n = h.len();
     let (a, x, bias) = (&a[..n], &x[..n], &bias[..n]);
     for j in 0..n {
@@ -689,5 +728,119 @@ fn gru_grads<T: Scalar>(
         (dxr[j], dxz[j], dxn[j]) = (dr, dz, dn);
         (dar[j], daz[j], dan[j]) = (dr, dz, dn * r);
         carry[j] = d * z;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    /// Past `n` every f32 buffer holds this; a kernel that writes there is caught.
+    const POISON: f32 = 1234.5;
+    const PAD: usize = 16;
+
+    /// Random pre-activation parts, a few far out (saturated gates) among them.
+    fn inputs(rng: &mut rand::rngs::StdRng, n: usize) -> Vec<f64> {
+        (0..n)
+            .map(
+                |_| {
+                    if rng.random::<f64>() < 0.05 {
+                        rng.random_range(-60.0..60.0)
+                    } else {
+                        rng.random_range(-4.0..4.0)
+                    }
+                },
+            )
+            .collect()
+    }
+
+    /// `v` in f32 with `PAD` poisoned elements after it.
+    fn padded(v: &[f64]) -> Vec<f32> {
+        v.iter().map(|&x| x as f32).chain(std::iter::repeat_n(POISON, PAD)).collect()
+    }
+
+    /// An f32 output against the f64 reference, and nothing written past `n`.
+    fn check(what: &str, got: &[f32], want: &[f64]) {
+        let n = want.len();
+        for (j, (g, w)) in got[..n].iter().zip(want).enumerate() {
+            let err = (*g as f64 - w).abs() / w.abs().max(1.0);
+            assert!(err <= 1e-6, "{what}[{j}] = {g}, want {w} (error {err:.1e})");
+        }
+        assert!(got[n..].iter().all(|&g| g == POISON), "{what}: written past its {n} units");
+    }
+
+    /// The f32 gate loops (on a CPU with AVX-512: the hand-vectorised kernels) against the
+    /// f64 portable loops on the same inputs, row lengths around the 16 lanes included.
+    #[test]
+    fn f32_gate_loops_match_f64() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        eprintln!("AVX-512 gate kernels: {}", if simd::available() { "in use" } else { "not on this CPU" });
+        for n in [1, 7, 15, 16, 17, 33, 64, 77] {
+            let p: Vec<Vec<f64>> = (0..13).map(|_| inputs(&mut rng, n)).collect();
+            let q: Vec<Vec<f32>> = p.iter().map(|v| padded(v)).collect();
+            let (x64, b64) = ([&p[4][..], &p[5], &p[6], &p[7]], [&p[8][..], &p[9], &p[10], &p[11]]);
+            let (x32, b32) =
+                ([&q[4][..n], &q[5][..n], &q[6][..n], &q[7][..n]], [&q[8][..n], &q[9][..n], &q[10][..n], &q[11][..n]]);
+
+            // LSTM: the products of four gates (turned into i, f, g, o), c_prev → c, h
+            let [mut a0, mut a1, mut a2, mut a3] = [0, 1, 2, 3].map(|k| p[k].clone());
+            let (mut c64, mut h64) = (vec![0.0; n], vec![0.0; n]);
+            lstm_units::<f64, false>(&mut a0, &mut a1, &mut a2, &mut a3, x64, b64, &p[12], &mut c64, &mut h64);
+            let [mut g0, mut g1, mut g2, mut g3] = [0, 1, 2, 3].map(|k| q[k].clone());
+            let (mut c32, mut h32) = (vec![POISON; n + PAD], vec![POISON; n + PAD]);
+            lstm_units::<f32, true>(
+                &mut g0[..n],
+                &mut g1[..n],
+                &mut g2[..n],
+                &mut g3[..n],
+                x32,
+                b32,
+                &q[12][..n],
+                &mut c32[..n],
+                &mut h32[..n],
+            );
+            for (what, got, want) in [
+                ("i", &g0, &a0),
+                ("f", &g1, &a1),
+                ("g", &g2, &a2),
+                ("o", &g3, &a3),
+                ("c", &c32, &c64),
+                ("h", &h32, &h64),
+            ] {
+                check(&format!("lstm {what}, n = {n}"), got, want);
+            }
+
+            // GRU: the products of r, z, n and the recurrent slot, h_prev → h
+            let [mut a0, mut a1, mut a2, mut a3] = [0, 1, 2, 3].map(|k| p[k].clone());
+            let mut h64 = vec![0.0; n];
+            let (x64, b64) = ([x64[0], x64[1], x64[2]], [b64[0], b64[1], b64[2]]);
+            gru_units::<f64, false>(&mut a0, &mut a1, &mut a2, &mut a3, x64, b64, &p[12], &mut h64);
+            let [mut g0, mut g1, mut g2, mut g3] = [0, 1, 2, 3].map(|k| q[k].clone());
+            let mut h32 = vec![POISON; n + PAD];
+            let (x, b) = ([x32[0], x32[1], x32[2]], [b32[0], b32[1], b32[2]]);
+            gru_units::<f32, true>(
+                &mut g0[..n],
+                &mut g1[..n],
+                &mut g2[..n],
+                &mut g3[..n],
+                x,
+                b,
+                &q[12][..n],
+                &mut h32[..n],
+            );
+            for (what, got, want) in
+                [("r", &g0, &a0), ("z", &g1, &a1), ("n", &g2, &a2), ("rec", &g3, &a3), ("h", &h32, &h64)]
+            {
+                check(&format!("gru {what}, n = {n}"), got, want);
+            }
+
+            // VRNN
+            let mut h64 = vec![0.0; n];
+            vrnn_units::<f64, false>(&p[0], &p[4], &p[8], &mut h64);
+            let mut h32 = vec![POISON; n + PAD];
+            vrnn_units::<f32, true>(&q[0][..n], &q[4][..n], &q[8][..n], &mut h32[..n]);
+            check(&format!("vrnn h, n = {n}"), &h32, &h64);
+        }
     }
 }

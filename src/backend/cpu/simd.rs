@@ -1,0 +1,305 @@
+//! Hand-vectorised f32 gate loops for CPUs with AVX-512: the recurrent forward's activations
+//! in about half the instructions of the portable loops (`rnn::lstm_units` and its siblings,
+//! which stay the reference and run everywhere else, f64 included).
+//!
+//! What makes them cheaper than the auto-vectorised loops: 2ⁿ by `vscalefps` and n by
+//! `vrndscaleps` (no integer round trip, no clamps for overflow), the sigmoids' division as a
+//! 14-bit reciprocal and one Newton step, tanh as one rational function (no second branch
+//! near 0). Accuracy, checked below against f64: relative error within 1.5e-7 for sigmoid and
+//! 3.1e-7 for tanh (about 2.5 ulp; the portable tanh: 1.2e-7 absolute); NaN passes. Every lane
+//! does the same operations, so a unit's result does not depend on where a task's block
+//! starts (the plans' bit-identity holds).
+
+use std::any::TypeId;
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// Whether `T` is f32 (the only type these kernels serve).
+#[inline(always)]
+pub(super) fn is_f32<T: 'static>() -> bool {
+    TypeId::of::<T>() == TypeId::of::<f32>()
+}
+
+/// `s` as f32. Panics unless `T` is f32.
+#[inline(always)]
+pub(super) fn f32s<T: 'static>(s: &[T]) -> &[f32] {
+    assert!(is_f32::<T>());
+    // SAFETY: T is f32
+    unsafe { std::slice::from_raw_parts(s.as_ptr().cast(), s.len()) }
+}
+
+/// `s` as f32. Panics unless `T` is f32.
+#[inline(always)]
+pub(super) fn f32s_mut<T: 'static>(s: &mut [T]) -> &mut [f32] {
+    assert!(is_f32::<T>());
+    // SAFETY: T is f32
+    unsafe { std::slice::from_raw_parts_mut(s.as_mut_ptr().cast(), s.len()) }
+}
+
+/// Whether the kernels below may run (x86-64 with AVX-512F; detection is cached by std).
+#[inline(always)]
+pub(super) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(super) use x86::*;
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::*;
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn splat(x: f32) -> __m512 {
+        _mm512_set1_ps(x)
+    }
+
+    /// e^u: u = n·ln2 + r (ln2 in two parts, |r| ≤ ln2/2), a degree-6 polynomial for e^r
+    /// (relative error 2e-8 before rounding), scaled by 2ⁿ. u is clamped to [-104, 88.7]
+    /// (e^88.7 is below f32::MAX); NaN passes (`vminps` returns its second operand on NaN).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn exp(u: __m512) -> __m512 {
+        let u = _mm512_max_ps(splat(-104.0), _mm512_min_ps(splat(88.7), u));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
+            u,
+            splat(std::f32::consts::LOG2_E),
+        ));
+        let r = _mm512_fnmadd_ps(n, splat(0.693_359_4), u);
+        let r = _mm512_fnmadd_ps(n, splat(-2.121_944_4e-4), r);
+        let mut p = splat(1.394_858_1e-3);
+        for c in [8.375_129e-3, 4.166_621_7e-2, 0.166_664_15, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, splat(c));
+        }
+        _mm512_scalef_ps(p, n)
+    }
+
+    /// 1/d: `vrcp14ps` (relative error < 2⁻¹⁴) and one Newton step (error about 2⁻²⁸ before
+    /// rounding), three instructions that pipeline where a division holds the divider ~10 cycles.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn recip(d: __m512) -> __m512 {
+        let r0 = _mm512_rcp14_ps(d);
+        _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(d, r0, splat(1.0)), r0)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn sigmoid(z: __m512) -> __m512 {
+        recip(_mm512_add_ps(splat(1.0), exp(_mm512_sub_ps(_mm512_setzero_ps(), z))))
+    }
+
+    /// tanh as the odd degree-13 / even degree-6 rational function of Eigen's `ptanh_float`,
+    /// on x clamped to ±7.905 (where it reaches 1 in f32): relative error about 2.5 ulp on the
+    /// whole line, near 0 included (3.1e-7 at worst), with one division.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn tanh(x: __m512) -> __m512 {
+        let x = _mm512_max_ps(splat(-7.905_311), _mm512_min_ps(splat(7.905_311), x));
+        let x2 = _mm512_mul_ps(x, x);
+        let mut p = splat(-2.760_768_5e-16);
+        for c in [2.000_188e-13, -8.604_672e-11, 5.122_297e-8, 1.485_722_4e-5, 6.372_619_3e-4, 4.893_524_6e-3] {
+            p = _mm512_fmadd_ps(x2, p, splat(c));
+        }
+        let mut q = splat(1.198_258_4e-6);
+        for c in [1.185_347_1e-4, 2.268_434_6e-3, 4.893_525e-3] {
+            q = _mm512_fmadd_ps(x2, q, splat(c));
+        }
+        _mm512_div_ps(_mm512_mul_ps(x, p), q)
+    }
+
+    /// Lanes `j..j+16` that exist in a row of `n`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn lanes(j: usize, n: usize) -> __mmask16 {
+        if n - j >= 16 {
+            0xffff
+        } else {
+            (1u16 << (n - j)) - 1
+        }
+    }
+
+    /// # Safety
+    /// `s` holds the lanes of `m` from `j` on.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn load(s: &[f32], j: usize, m: __mmask16) -> __m512 {
+        unsafe { _mm512_maskz_loadu_ps(m, s.as_ptr().add(j)) }
+    }
+
+    /// # Safety
+    /// As `load`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn store(s: &mut [f32], j: usize, m: __mmask16, v: __m512) {
+        unsafe { _mm512_mask_storeu_ps(s.as_mut_ptr().add(j), m, v) }
+    }
+
+    /// `x + bias + a` of lanes `j..` (the order of the portable loops' sums).
+    ///
+    /// # Safety
+    /// As `load`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn pre(x: &[f32], bias: &[f32], a: &[f32], j: usize, m: __mmask16) -> __m512 {
+        unsafe { _mm512_add_ps(_mm512_add_ps(load(x, j, m), load(bias, j, m)), load(a, j, m)) }
+    }
+
+    /// `rnn::lstm_units` for f32: the same arguments, results and slice lengths.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F (`available()`); every slice holds at least `h.len()` elements.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn lstm_units(
+        ai: &mut [f32],
+        af: &mut [f32],
+        ag: &mut [f32],
+        ao: &mut [f32],
+        x: [&[f32]; 4],
+        bias: [&[f32]; 4],
+        c_prev: &[f32],
+        c: &mut [f32],
+        h: &mut [f32],
+    ) {
+        let n = h.len();
+        for s in [&*ai, &*af, &*ag, &*ao, x[0], x[1], x[2], x[3], bias[0], bias[1], bias[2], bias[3], c_prev, &*c] {
+            assert!(s.len() >= n);
+        }
+        for j in (0..n).step_by(16) {
+            let m = lanes(j, n);
+            let i = sigmoid(pre(x[0], bias[0], ai, j, m));
+            let f = sigmoid(pre(x[1], bias[1], af, j, m));
+            let g = tanh(pre(x[2], bias[2], ag, j, m));
+            let o = sigmoid(pre(x[3], bias[3], ao, j, m));
+            let cj = _mm512_add_ps(_mm512_mul_ps(f, load(c_prev, j, m)), _mm512_mul_ps(i, g));
+            store(c, j, m, cj);
+            store(h, j, m, _mm512_mul_ps(o, tanh(cj)));
+            store(ai, j, m, i);
+            store(af, j, m, f);
+            store(ag, j, m, g);
+            store(ao, j, m, o);
+        }
+    }
+
+    /// `rnn::gru_units` for f32.
+    ///
+    /// # Safety
+    /// As `lstm_units`.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn gru_units(
+        ar: &mut [f32],
+        az: &mut [f32],
+        an: &mut [f32],
+        a_rec: &mut [f32],
+        x: [&[f32]; 3],
+        bias: [&[f32]; 3],
+        h_prev: &[f32],
+        h: &mut [f32],
+    ) {
+        let n = h.len();
+        for s in [&*ar, &*az, &*an, &*a_rec, x[0], x[1], x[2], bias[0], bias[1], bias[2], h_prev] {
+            assert!(s.len() >= n);
+        }
+        for j in (0..n).step_by(16) {
+            let m = lanes(j, n);
+            let r = sigmoid(pre(x[0], bias[0], ar, j, m));
+            let z = sigmoid(pre(x[1], bias[1], az, j, m));
+            let rec = _mm512_add_ps(load(bias[2], j, m), load(an, j, m));
+            let nn = tanh(_mm512_add_ps(load(x[2], j, m), _mm512_mul_ps(r, rec)));
+            let hj =
+                _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), z), nn), _mm512_mul_ps(z, load(h_prev, j, m)));
+            store(h, j, m, hj);
+            store(ar, j, m, r);
+            store(az, j, m, z);
+            store(an, j, m, nn);
+            store(a_rec, j, m, rec);
+        }
+    }
+
+    /// `rnn::vrnn_units` for f32.
+    ///
+    /// # Safety
+    /// As `lstm_units`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn vrnn_units(a: &[f32], x: &[f32], bias: &[f32], h: &mut [f32]) {
+        let n = h.len();
+        assert!(a.len() >= n && x.len() >= n && bias.len() >= n);
+        for j in (0..n).step_by(16) {
+            let m = lanes(j, n);
+            store(h, j, m, tanh(pre(x, bias, a, j, m)));
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        /// Runs `f` on 16 inputs at once, returning the 16 results.
+        fn lanes16(f: unsafe fn(__m512) -> __m512, x: &[f32; 16]) -> [f32; 16] {
+            let mut out = [0f32; 16];
+            unsafe { _mm512_storeu_ps(out.as_mut_ptr(), f(_mm512_loadu_ps(x.as_ptr()))) };
+            out
+        }
+
+        /// Worst relative error of `f` against `want` (f64) over `xs`, and the NaN check.
+        fn worst(f: unsafe fn(__m512) -> __m512, want: fn(f64) -> f64, xs: &[f32]) -> f64 {
+            let mut worst = 0f64;
+            for ch in xs.chunks_exact(16) {
+                let got = lanes16(f, ch.try_into().unwrap());
+                for (x, g) in ch.iter().zip(got) {
+                    let w = want(*x as f64);
+                    assert!(g.is_finite(), "f({x}) = {g}");
+                    // below 1e-30 the relative error means nothing (and sigmoid's far tail
+                    // is clamped at e^-88.7 ≈ 3e-39)
+                    if w.abs() > 1e-30 {
+                        worst = worst.max((g as f64 - w).abs() / w.abs());
+                    } else {
+                        assert!((g as f64).abs() < 1e-30, "f({x}) = {g}, want {w}");
+                    }
+                }
+            }
+            worst
+        }
+
+        fn grid() -> Vec<f32> {
+            // dense near 0, then out to ±100, and the extremes
+            let mut xs: Vec<f32> = (-200_000..200_000).map(|i| i as f32 * 5e-5).collect();
+            xs.extend((-100_000..100_000).map(|i| i as f32 * 1e-3));
+            xs.extend([1e-30, -1e-30, 1e-8, -1e-8, 0.0, -0.0, 1e30, -1e30, f32::MAX, f32::MIN]);
+            xs.extend([f32::INFINITY, f32::NEG_INFINITY]);
+            while !xs.len().is_multiple_of(16) {
+                xs.push(0.5);
+            }
+            xs
+        }
+
+        #[test]
+        fn activations_are_accurate() {
+            if !available() {
+                eprintln!("no AVX-512F on this CPU: the f32 kernels are not used here");
+                return;
+            }
+            let xs = grid();
+            let sig = worst(sigmoid, |x| 1.0 / (1.0 + (-x).exp()), &xs);
+            let th = worst(tanh, f64::tanh, &xs);
+            let ex: Vec<f32> = xs.iter().map(|x| x.clamp(-80.0, 80.0)).collect();
+            let e = worst(exp, f64::exp, &ex);
+            eprintln!("worst relative errors: sigmoid {sig:.2e}, tanh {th:.2e}, exp {e:.2e}");
+            assert!(sig < 2e-7 && th < 4e-7 && e < 2e-7, "sigmoid {sig:.2e}, tanh {th:.2e}, exp {e:.2e}");
+            for f in [sigmoid as unsafe fn(__m512) -> __m512, tanh, exp] {
+                let got = lanes16(f, &[f32::NAN; 16]);
+                assert!(got.iter().all(|g| g.is_nan()), "NaN must pass: {got:?}");
+            }
+        }
+    }
+}
