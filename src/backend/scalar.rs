@@ -204,6 +204,7 @@ pub fn fast_tanh_f32(x: f32) -> f32 {
 /// Cephes-style `expf`: x = n·ln2 + r, |r| ≤ ln2/2, degree-6 polynomial for e^r, 2^n from the
 /// exponent bits. Round-to-nearest by the 1.5·2^23 trick so the loop vectorises without SSE4.1.
 #[inline(always)]
+#[allow(clippy::manual_clamp)] // two compares that let NaN through, as the loops vectorise them
 pub fn exp_f32<const FMA: bool>(x: f32) -> f32 {
     // NaN fails both comparisons and passes through
     let x = if x > 88.0 {

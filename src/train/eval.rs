@@ -54,7 +54,7 @@ pub fn eval_checkpoint<B: Backend>(
     }
     let (ckpt, step) = checkpoint::latest_valid_for(run_dir, "to evaluate")?;
     let mut env = rocp_envs::make(&cfg.env, seed).map_err(|e| anyhow!("{e}"))?;
-    let spec = env.spec().clone();
+    let spec = *env.spec();
     let acfg = cfg.agent()?;
     let t_max = if acfg.recurrent() { spec.max_steps } else { 1 };
     let mut agent = Agent::new(be, acfg, spec.obs_dim, spec.act_dim, t_max, cfg.batch_size, 0);
