@@ -54,8 +54,11 @@ pub fn write_error(path: &Path, e: safetensors::SafeTensorError) -> anyhow::Erro
     }
 }
 
+/// Arrays by name and string metadata, as [`read_arrays`] returns them.
+pub type ArraysAndMeta = (BTreeMap<String, Vec<f64>>, BTreeMap<String, String>);
+
 /// Read a file written by [`write_arrays`]: arrays by name and the metadata.
-pub fn read_arrays(path: &Path) -> Result<(BTreeMap<String, Vec<f64>>, BTreeMap<String, String>)> {
+pub fn read_arrays(path: &Path) -> Result<ArraysAndMeta> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?;

@@ -96,9 +96,9 @@ fn ddpg_and_td3_targets_match_hand_computation_on<B: Backend>(be: &B, tol: f64) 
                 .map(|k| mlp(&critic_t, k, &[s2.clone(), a2.clone()].concat(), false)[0])
                 .fold(f64::INFINITY, f64::min);
             let y = batch.rew[i] as f64 + cfg.gamma * (1.0 - batch.done[i] as f64) * qn;
-            for k in 0..nq {
+            for (k, lk) in loss.iter_mut().enumerate().take(nq) {
                 let q = mlp(&critic, k, &[s.clone(), a.clone()].concat(), false)[0];
-                loss[k] += (q - y).powi(2) / b as f64;
+                *lk += (q - y).powi(2) / b as f64;
                 if k == 0 {
                     qmean += q / b as f64;
                 }

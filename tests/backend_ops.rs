@@ -222,6 +222,7 @@ fn fill_and_copy_match() {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn sum_rows_case<B: Backend>(
     be: &B,
     modules: usize,

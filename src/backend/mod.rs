@@ -342,6 +342,7 @@ pub trait Backend: Send + Sync {
     /// A new zero-filled tensor.
     fn zeros(&self, shape: &[usize]) -> Self::Tensor;
     /// A new tensor holding `data` (row-major).
+    #[allow(clippy::wrong_self_convention)] // a constructor on the backend, which it needs
     fn from_host(&self, data: &[Self::Elem], shape: &[usize]) -> Self::Tensor;
     /// Overwrite the contents of `t` with `data` (in submission order with the enqueued ops).
     fn write(&self, t: &Self::Tensor, data: &[Self::Elem]);

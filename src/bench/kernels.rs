@@ -28,6 +28,7 @@ fn fill(len: usize, s: f32) -> Vec<f32> {
     (0..len).map(|i| ((i as f32 * 0.618 + s).fract() - 0.5) * 0.1).collect()
 }
 
+#[allow(clippy::too_many_arguments)]
 fn time_gemm<B: Backend<Elem = f32>>(
     be: &B,
     sync: &dyn Fn(),

@@ -165,6 +165,7 @@ fn check_finite<B: Backend>(be: &B, agent: &Learners<B>) -> Result<()> {
 
 /// Median ms per update (of all seeds together). Each timed call runs one full cycle of
 /// updates, so the median is the average update, not the shorter critic-only one.
+#[allow(clippy::too_many_arguments)]
 fn time_update<B: Backend>(
     be: &B,
     sync: &dyn Fn(),
