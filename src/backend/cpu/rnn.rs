@@ -314,7 +314,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     let h_prev = unsafe { ctx.hs.get(state(md, t), b * h) };
     // This step's input projections of this task's units, into L2 while the products run:
     // each row's are one 4 KiB page, which the hardware prefetchers do not run ahead into
-    // (twin critics: 3 % off the forward, 1 % off the RSAC update; measured in session 8).
+    // (twin critics: 3 % off the forward, 1 % off the one-thread RSAC update; session 8).
     #[cfg(target_arch = "x86_64")]
     {
         let line = 64 / std::mem::size_of::<T>();

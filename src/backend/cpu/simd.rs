@@ -4,10 +4,11 @@
 //!
 //! What makes them cheaper than the auto-vectorised loops: 2ⁿ by `vscalefps` and n by
 //! `vrndscaleps` (no integer round trip), the sigmoids' division as a 14-bit reciprocal and one
-//! Newton step, tanh as one rational function (no second branch near 0). Accuracy, checked below against f64: relative error within 1.5e-7 for sigmoid and
-//! 3.1e-7 for tanh (about 2.5 ulp; the portable tanh: 1.2e-7 absolute); NaN passes. Every lane
-//! does the same operations, so a unit's result does not depend on where a task's block
-//! starts (the plans' bit-identity holds).
+//! Newton step, tanh as one rational function (no second branch near 0). Accuracy, checked
+//! below against f64: relative error within 1.5e-7 for sigmoid and 3.1e-7 for tanh (about
+//! 2.5 ulp; the portable tanh: 1.2e-7 absolute); NaN passes. Every lane does the same
+//! operations, so a unit's result does not depend on where a task's block starts (the plans'
+//! bit-identity holds).
 
 use std::any::TypeId;
 #[cfg(target_arch = "x86_64")]
