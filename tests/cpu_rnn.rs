@@ -188,3 +188,82 @@ fn batched_products_are_bit_identical_to_one_module() {
         }
     }
 }
+
+/// A narrow input's projection made inside the steps (`rnn_layer_forward` on the CPU) equals
+/// the GEMM into `xp` followed by the steps: every cell (GRU with its projection bias), an input
+/// shared by the modules or one per module, widths 1 to 16, units that do not fill a block, one
+/// and two threads, with and without the BPTT cache. `xp` is poisoned on the folded side, so a
+/// read of it would show as NaN.
+#[test]
+fn folded_input_projection_equals_the_gemm_path() {
+    use rocp_gpu::backend::{Gemm, RnnForward, RnnShape};
+    let mut rng = Rng::fresh("cpu rnn folded input");
+    for cell in [Cell::Lstm, Cell::Gru, Cell::Vrnn] {
+        for (m, mx, width, h, t, b) in [(1, 1, 3, 256, 9, 10), (2, 1, 16, 200, 7, 10), (3, 3, 1, 37, 5, 4)] {
+            let gh = cell.gates() * h;
+            let s = RnnShape { cell, modules: m, steps: t, batch: b, hidden: h };
+            let cw = cell.cache_width();
+            let (xs, wih, bih, whh, bhh) = (
+                rng.vec(mx * t * b * width),
+                rng.vec(m * gh * width),
+                rng.vec(m * gh),
+                rng.vec(m * gh * h),
+                rng.vec(m * gh),
+            );
+            let h0 = rng.vec(m * b * h);
+            for threads in [1, 2] {
+                for keep in [false, true] {
+                    let run = |folded: bool| {
+                        let be = CpuBackend::<f64>::new();
+                        let x = up(&be, &xs, &[mx, t * b, width]);
+                        let w_ih = up(&be, &wih, &[m, gh, width]);
+                        let b_ih = up(&be, &bih, &[m, gh]);
+                        let (w_hh, b_hh) = (up(&be, &whh, &[m, gh, h]), up(&be, &bhh, &[m, gh]));
+                        let xp = poisoned(&be, &[m, t * b, gh]);
+                        // initial state h0 (c0 too), the rest poisoned
+                        let mut hv = vec![f64::NAN; m * (t + 1) * b * h];
+                        for md in 0..m {
+                            hv[md * (t + 1) * b * h..][..b * h].copy_from_slice(&h0[md * b * h..][..b * h]);
+                        }
+                        let hs = up(&be, &hv, &[m * (t + 1) * b * h]);
+                        let cs = up(&be, &hv, &[m * (t + 1) * b * h]);
+                        let cache = poisoned(&be, &[(m * t * b * cw * h).max(1)]);
+                        let bias = (cell == Cell::Gru).then_some(&b_ih);
+                        let f = RnnForward {
+                            xp: &xp,
+                            w_hh: &w_hh,
+                            b_hh: &b_hh,
+                            hs: &hs,
+                            cs: (cell == Cell::Lstm).then_some(&cs),
+                            cache: (keep && cw > 0).then_some(&cache),
+                        };
+                        pool(threads).install(|| {
+                            if folded {
+                                be.rnn_layer_forward(&s, &x, &w_ih, bias, &f);
+                            } else {
+                                be.gemm(&x, &w_ih, bias, &xp, Gemm::nt());
+                                be.rnn_forward(&s, &f);
+                            }
+                        });
+                        let mut out = down(&be, &hs);
+                        if cell == Cell::Lstm {
+                            out.extend(down(&be, &cs));
+                        }
+                        if keep && cw > 0 {
+                            out.extend(down(&be, &cache));
+                        }
+                        out
+                    };
+                    let (got, want) = (run(true), run(false));
+                    assert!(got.iter().all(|v| v.is_finite()), "{cell:?} M={m}: a folded output was not written");
+                    assert_close(
+                        &format!("{cell:?} M={m} Mx={mx} in={width} H={h}, {threads} threads, keep {keep}"),
+                        &got,
+                        &want,
+                        1e-12,
+                    );
+                }
+            }
+        }
+    }
+}

@@ -510,6 +510,22 @@ pub trait Backend: Send + Sync {
         }
     }
 
+    /// A whole layer forward from its input: `f.xp = x·W_ihᵀ (+ b_ih)` for every step (`x`
+    /// `[Mx, T·B, in]`, Mx = 1 or M; `w_ih` `[M, G·H, in]`), then [`Backend::rnn_forward`].
+    /// `f.xp` is then workspace: an executor may fold a narrow input's projection into the steps
+    /// and leave it unwritten (the CPU does, see `CpuBackend`).
+    fn rnn_layer_forward(
+        &self,
+        shape: &RnnShape,
+        x: &Self::Tensor,
+        w_ih: &Self::Tensor,
+        b_ih: Option<&Self::Tensor>,
+        f: &RnnForward<Self::Tensor>,
+    ) {
+        self.gemm(x, w_ih, b_ih, f.xp, Gemm::nt());
+        self.rnn_forward(shape, f);
+    }
+
     /// Every BPTT step, `t = T−1 … 0` ([`Backend::rnn_step_backward`] each). With `bias_grads`
     /// `(db_ih, db_hh)` (each `[M, G·H]`), also the bias gradients: `db_ih += Σ_{t,b} dxp` and
     /// `db_hh += Σ_{t,b} da` (`dxp` for LSTM and VRNN), as [`Backend::sum_rows`] would add them;

@@ -3,7 +3,8 @@
 //! Q2, targets, seeds) in every dispatch.
 //!
 //! Per layer the forward pass is one GEMM for the input projection of all steps, then one fused
-//! dispatch per step (`Backend::rnn_forward`: `rnn_step` for every step). BPTT is one fused
+//! dispatch per step (`Backend::rnn_layer_forward`: `rnn_step` for every step; the CPU folds a
+//! narrow input's projection into its steps). BPTT is one fused
 //! dispatch per step in reverse time (`Backend::rnn_backward`), then the weight gradients as
 //! GEMMs over all steps at once.
 //! Sequences are time-major: `x` is `[Mx, T, B, in]` (Mx = 1: one input shared by all modules),
@@ -157,14 +158,13 @@ impl Rnn {
                 if l == 0 { self.input } else { h },
             ]);
             let (b_ih, b_hh) = (ps.value(&self.name("bias_ih", l)), ps.value(&self.name("bias_hh", l)));
-            let bias = if self.summed_bias() {
+            // the projection's bias: none when the steps add b_ih + b_hh
+            let (bias, proj_bias) = if self.summed_bias() {
                 let sum = lw.bias.sub(0, &[m, gh]);
                 be.binary(Binary::Add, &b_ih, &b_hh, &sum);
-                be.gemm(&inp, &ps.value(&self.name("weight_ih", l)), None, &xp, Gemm::nt());
-                sum
+                (sum, None)
             } else {
-                be.gemm(&inp, &ps.value(&self.name("weight_ih", l)), Some(&b_ih), &xp, Gemm::nt());
-                b_hh
+                (b_hh, Some(&b_ih))
             };
             let hs = lw.hs.sub(0, &[m, t + 1, b, h]);
             let cs = lw.cs.sub(0, &[m, t + 1, b, h]);
@@ -193,7 +193,7 @@ impl Rnn {
                 cs: lstm.then_some(&cs),
                 cache: (keep && self.cell != Cell::Vrnn).then_some(&cache),
             };
-            be.rnn_forward(&shape, &f);
+            be.rnn_layer_forward(&shape, &inp, &ps.value(&self.name("weight_ih", l)), proj_bias, &f);
             // contiguous outputs [M, T, B, H] for the next layer and the heads
             let out = self.outputs(lw, t, b);
             let after_first = hs.sub(bh, &[m * seq - bh]);

@@ -107,6 +107,11 @@ pub(crate) enum Pack {
 /// per output element (the `gemm` crate's k-blocking depends on the call's shape).
 const GEMM_COLS: usize = 64;
 
+/// Widest layer input whose projection the recurrent steps make themselves
+/// (`rnn_layer_forward`): about `in` multiply-adds per gate unit and row, against a GEMM's
+/// `[T·B, G·H]` written and read back.
+const FOLDED_INPUT: usize = 16;
+
 /// The packed copy of the weights at `key` (storage, offset, length, layout, block) as they were
 /// at `stamp`.
 struct Packed<T> {
@@ -711,7 +716,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn rnn_step(&self, shape: &RnnShape, t: usize, f: &RnnForward<CpuTensor<T>>) {
-        rnn::forward(self, shape, t..t + 1, f);
+        rnn::forward(self, shape, t..t + 1, f, None);
     }
 
     fn rnn_step_backward(&self, shape: &RnnShape, t: usize, g: &RnnBackward<CpuTensor<T>>) {
@@ -719,7 +724,27 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 
     fn rnn_forward(&self, shape: &RnnShape, f: &RnnForward<CpuTensor<T>>) {
-        rnn::forward(self, shape, 0..shape.steps, f);
+        rnn::forward(self, shape, 0..shape.steps, f, None);
+    }
+
+    /// An input of at most `FOLDED_INPUT` features (observations and actions: the first layer
+    /// of every summarizer here) is projected inside the steps, a row at a time into L1:
+    /// the `[T·B, G·H]` projections (8 MB at the paper's size) are then neither written nor
+    /// read back. Wider inputs go through one GEMM, as on the GPU.
+    fn rnn_layer_forward(
+        &self,
+        shape: &RnnShape,
+        x: &CpuTensor<T>,
+        w_ih: &CpuTensor<T>,
+        b_ih: Option<&CpuTensor<T>>,
+        f: &RnnForward<CpuTensor<T>>,
+    ) {
+        if *x.shape.last().unwrap_or(&0) <= FOLDED_INPUT {
+            rnn::forward(self, shape, 0..shape.steps, f, Some(rnn::Input { x, w_ih, b_ih }));
+        } else {
+            self.gemm(x, w_ih, b_ih, f.xp, Gemm::nt());
+            self.rnn_forward(shape, f);
+        }
     }
 
     fn rnn_backward(

@@ -242,11 +242,34 @@ macro_rules! multiversion {
     };
 }
 
+/// A layer's input, for the forward steps to project themselves (`Backend::rnn_layer_forward`).
+pub(super) struct Input<'a, T> {
+    /// `[Mx, T·B, in]`, Mx = 1 (shared by the modules) or M
+    pub x: &'a CpuTensor<T>,
+    /// `[M, G·H, in]`
+    pub w_ih: &'a CpuTensor<T>,
+    /// `[M, G·H]`, when the projection has a bias (GRU)
+    pub b_ih: Option<&'a CpuTensor<T>>,
+}
+
+/// The input and its weights as the steps read them.
+struct Folded<'a, T> {
+    x: &'a [T],
+    /// of `x`: T·B·in, or 0 when the modules share it
+    module_stride: usize,
+    width: usize,
+    /// `W_ihᵀ` `[M, in, G·H]`
+    wt: &'a [T],
+    b_ih: Option<&'a [T]>,
+}
+
 /// Everything the forward steps read and write (slices of whole tensor views, so indices are
 /// relative to the views).
 struct Fwd<'a, T> {
     s: &'a RnnShape,
+    /// the projections `xp`, unless `input` is there
     xp: &'a [T],
+    input: Option<Folded<'a, T>>,
     bias: &'a [T],
     /// packed `W_hhᵀ` (`Pack::Forward`)
     wt: &'a [T],
@@ -256,8 +279,16 @@ struct Fwd<'a, T> {
 }
 
 /// Forward steps `steps` (in order): `a = xp[t] + b_hh + hs[t]·W_hhᵀ`, the gates, `hs[t+1]`
-/// (LSTM `cs[t+1]`), and the activations into `cache[t]` if there is one.
-pub(super) fn forward<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, steps: Range<usize>, f: &RnnForward<CpuTensor<T>>) {
+/// (LSTM `cs[t+1]`), and the activations into `cache[t]` if there is one. With `input`, each
+/// task projects its units' `xp[t]` from the input itself, into its scratch (`xp` is not read):
+/// a narrow input's projection then never goes through memory (`CpuBackend::rnn_layer_forward`).
+pub(super) fn forward<T: Scalar>(
+    be: &CpuBackend<T>,
+    s: &RnnShape,
+    steps: Range<usize>,
+    f: &RnnForward<CpuTensor<T>>,
+    input: Option<Input<'_, T>>,
+) {
     if steps.is_empty() {
         return;
     }
@@ -266,20 +297,57 @@ pub(super) fn forward<T: Scalar>(be: &CpuBackend<T>, s: &RnnShape, steps: Range<
     let plan = Plan::new::<T>(s, steps.len());
     let wt = be.packed(f.w_hh, m, gh, h, Pack::Forward(s.cell.gates()), plan.block);
     let (xp, bias) = (f.xp.r(), f.b_hh.r());
+    let x = input.as_ref().map(|i| i.x.r());
+    let b_ih = input.as_ref().and_then(|i| i.b_ih.map(|b| b.r()));
+    // W_ihᵀ per module (a few KB for the narrow inputs folded here)
+    let (width, w_ih_t) = match &input {
+        Some(i) => {
+            let width = i.w_ih.len() / (m * gh);
+            assert_eq!(i.w_ih.len(), m * gh * width, "rnn w_ih: {:?} for {s:?}", i.w_ih.shape);
+            let w = i.w_ih.r();
+            let w = &w[i.w_ih.range()];
+            let mut t = vec![T::ZERO; m * width * gh];
+            for md in 0..m {
+                for r in 0..gh {
+                    for c in 0..width {
+                        t[(md * width + c) * gh + r] = w[(md * gh + r) * width + c];
+                    }
+                }
+            }
+            (width, t)
+        }
+        None => (0, Vec::new()),
+    };
+    let folded = input.as_ref().map(|i| {
+        let per_module = s.steps * s.batch * width;
+        let mx = i.x.len() / per_module.max(1);
+        assert!(i.x.len() == mx * per_module && (mx == 1 || mx == m), "rnn input: {:?} for {s:?}", i.x.shape);
+        if let Some(b) = i.b_ih {
+            assert_eq!(b.len(), m * gh, "rnn b_ih: {:?} for {s:?}", b.shape);
+        }
+        Folded {
+            x: &x.as_ref().unwrap()[i.x.range()],
+            module_stride: if mx == 1 { 0 } else { per_module },
+            width,
+            wt: &w_ih_t,
+            b_ih: b_ih.as_ref().map(|g| &g[i.b_ih.unwrap().range()]),
+        }
+    });
     let mut hs = f.hs.w();
     let mut cs = f.cs.map(|c| c.w());
     let mut cache = f.cache.map(|c| c.w());
     let ctx = Fwd {
         s,
         xp: &xp[f.xp.range()],
+        input: folded,
         bias: &bias[f.b_hh.range()],
         wt: &wt,
         hs: Shared::new(&mut hs[f.hs.range()]),
         cs: cs.as_mut().map(|c| Shared::new(&mut c[f.cs.unwrap().range()])),
         cache: cache.as_mut().map(|c| Shared::new(&mut c[f.cache.unwrap().range()])),
     };
-    // per row the G products, then the cache's extra block (GRU)
-    let width = s.batch * s.cell.gates().max(s.cell.cache_width()) * plan.block;
+    // per row the G products, then the cache's extra block (GRU); then one row's projections
+    let width = (s.batch * s.cell.gates().max(s.cell.cache_width()) + s.cell.gates()) * plan.block;
     run_steps(
         &plan,
         steps,
@@ -306,7 +374,8 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     let (tt, b, h, gh, g, cw) = (s.steps, s.batch, s.hidden, s.gh(), s.cell.gates(), s.cell.cache_width());
     let (j0, n) = (units.start, units.len());
     let wd = g.max(cw);
-    let a = &mut scratch[..b * wd * n];
+    let (a, rest) = scratch.split_at_mut(b * wd * n);
+    let xs = &mut rest[..g * n];
     // row 0 of hs[t] and cs[t]
     let state = |md: usize, t: usize| (md * (tt + 1) + t) * b * h;
     // SAFETY (every `get`, `get_mut` below): this task alone writes `units` of module md at
@@ -316,7 +385,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     // each row's are one 4 KiB page, which the hardware prefetchers do not run ahead into
     // (twin critics: 3 % off the forward, 1 % off the one-thread RSAC update; session 8).
     #[cfg(target_arch = "x86_64")]
-    {
+    if ctx.input.is_none() {
         let line = 64 / std::mem::size_of::<T>();
         for r in 0..b {
             for k in 0..g {
@@ -358,8 +427,16 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     }
     let bias = |k: usize| &ctx.bias[md * gh + k * h + j0..][..n];
     for r in 0..b {
-        let xo = ((md * tt + t) * b + r) * gh + j0;
-        let x = |k: usize| &ctx.xp[xo + k * h..][..n];
+        // this row's projections: from xp, or made here from the input
+        let (xv, xo): (&[T], usize) = match &ctx.input {
+            None => (ctx.xp, ((md * tt + t) * b + r) * gh + j0),
+            Some(inp) => {
+                project_row::<T, FMA>(inp, md, t * b + r, gh, h, j0, xs);
+                (xs, 0)
+            }
+        };
+        let stride = if ctx.input.is_some() { n } else { h };
+        let x = |k: usize| &xv[xo + k * stride..][..n];
         let ar = &mut a[r * wd * n..(r + 1) * wd * n];
         let hn = unsafe { ctx.hs.get_mut(state(md, t + 1) + r * h + j0, n) };
         match s.cell {
@@ -387,6 +464,35 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
             let co = ((md * tt + t) * b + r) * cw * h + j0;
             for k in 0..cw {
                 unsafe { cache.get_mut(co + k * h, n) }.copy_from_slice(&ar[k * n..(k + 1) * n]);
+            }
+        }
+    }
+}
+
+/// Row `row` (t·B + b) of module `md`'s input projection, units `j0..j0 + n` of each gate:
+/// `out[k·n + j] = b_ih + Σ_i x[i]·W_ih[k·H + j0 + j][i]`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn project_row<T: Scalar, const FMA: bool>(
+    inp: &Folded<'_, T>,
+    md: usize,
+    row: usize,
+    gh: usize,
+    h: usize,
+    j0: usize,
+    out: &mut [T],
+) {
+    let n = out.len() / (gh / h);
+    let xrow = &inp.x[md * inp.module_stride + row * inp.width..][..inp.width];
+    for (k, o) in out.chunks_exact_mut(n).enumerate() {
+        match inp.b_ih {
+            Some(bi) => o.copy_from_slice(&bi[md * gh + k * h + j0..][..n]),
+            None => o.fill(T::ZERO),
+        }
+        for (i, &xi) in xrow.iter().enumerate() {
+            let w = &inp.wt[(md * inp.width + i) * gh + k * h + j0..][..n];
+            for (oj, &wj) in o.iter_mut().zip(w) {
+                *oj += xi * wj;
             }
         }
     }
