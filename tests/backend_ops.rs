@@ -523,3 +523,61 @@ fn gpu_records_until_read() {
     assert_eq!(be.read(&y), vec![3.0, -6.0, 9.0]);
     assert_eq!(be.read(&z), vec![5.0, 5.0, 5.0]);
 }
+
+/// Weight-gradient products with a narrow output (`dW_ih += dxpᵀ·x` of a first layer: the CPU
+/// computes these in one pass down the rows of A instead of with the `gemm` crate) against a
+/// plain triple loop on the host, and on every GPU variant against the f64 CPU backend.
+#[test]
+fn narrow_transposed_products_match_a_plain_loop() {
+    let gpus = gpu_variants();
+    let mut rng = Rng::fresh("narrow tn gemm");
+    for &(modules, m, k, n, accumulate, shared_b) in &[
+        (1usize, 1024usize, 2010usize, 3usize, true, false),
+        (5, 64, 65, 1, false, true),
+        (2, 257, 300, 8, false, false),
+    ] {
+        let g = Gemm { trans_a: true, ..if accumulate { Gemm::nn().accumulate() } else { Gemm::nn().act(Act::Relu) } };
+        let c = GemmCase {
+            modules,
+            shared_a: false,
+            shared_b,
+            m,
+            k,
+            n,
+            g,
+            bias: (!accumulate).then_some(false),
+            pad: 3,
+            seed: rng.next_u64(),
+        };
+        // the same inputs as gemm_case draws them, multiplied by hand
+        let mut r = Rng::seeded(c.seed);
+        let a = r.vec(modules * k * m);
+        let mb = if shared_b { 1 } else { modules };
+        let bbuf = r.vec(mb * k * n + 6);
+        let b = &bbuf[3..];
+        let bias = if accumulate { vec![0.0; modules * n] } else { r.vec(modules * n) };
+        let c0 = if accumulate { r.vec(modules * m * n) } else { vec![0.0; modules * m * n] };
+        let mut want = vec![0.0; modules * m * n];
+        for md in 0..modules {
+            let bm = if shared_b { 0 } else { md };
+            for i in 0..m {
+                for j in 0..n {
+                    let mut s = 0.0;
+                    for l in 0..k {
+                        s += a[(md * k + l) * m + i] * b[(bm * k + l) * n + j];
+                    }
+                    let o = (md * m + i) * n + j;
+                    want[o] = if accumulate { c0[o] + s } else { (s + bias[md * n + j]).max(0.0) };
+                }
+            }
+        }
+        let got64 = gemm_case(&CpuBackend::<f64>::new(), c);
+        assert_close(&format!("{c:?} [cpu f64 against the loop]"), &got64[0], &want, 1e-12);
+        let got32 = gemm_case(&CpuBackend::<f32>::new(), c);
+        assert_close(&format!("{c:?} [cpu f32 against the loop]"), &got32[0], &want, 2e-6 * (k as f64).sqrt());
+        for gpu in gpus.iter() {
+            let got = gemm_case(gpu, c);
+            assert_close(&format!("{c:?} [{}]", gpu.describe()), &got[0], &got64[0], 2e-6 * (k as f64).sqrt());
+        }
+    }
+}

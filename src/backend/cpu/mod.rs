@@ -344,6 +344,8 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 if !g.accumulate {
                     c.fill(T::ZERO);
                 }
+            } else if n <= NARROW_TN && m >= 64 && geo.a_strides[0] == 1 && k >= 64 {
+                narrow_tn(m, n, k, &ad[ao..], geo.a_strides[1], &bd[bo..], geo.b_strides, g.accumulate, c);
             } else {
                 // SAFETY: the geometry check bounds every index by the tensors' shapes, and the
                 // output slice is borrowed mutably and disjoint from the inputs (no_alias).
@@ -754,6 +756,44 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         bias_grads: Option<(&CpuTensor<T>, &CpuTensor<T>)>,
     ) {
         rnn::backward(self, shape, 0..shape.steps, g, bias_grads);
+    }
+}
+
+/// Widest output of a product `op(A)·B` with `op(A)` stored transposed (`Aᵀ` row-major, as in
+/// a weight gradient `dxpᵀ·x`) that `narrow_tn` computes instead of the `gemm` crate.
+const NARROW_TN: usize = 8;
+
+/// `c = (c +) op(A)·B` for `op(A)` `[m, k]` stored as rows of `m` (`a[l·a_row + i]`) and a
+/// narrow `n`: one pass down the rows of A, each row scaled into `n` accumulator rows that stay
+/// in L1. The first layer's `dW_ih += dxpᵀ·x` (1024 x 3, summed over 2010 rows) took the `gemm`
+/// crate 1.8 ms, about 7 GFLOP/s; this is one read of `dxp`.
+#[allow(clippy::too_many_arguments)]
+fn narrow_tn<T: Scalar>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    a_row: usize,
+    b: &[T],
+    b_strides: [usize; 3],
+    accumulate: bool,
+    c: &mut [T],
+) {
+    let mut acc = vec![T::ZERO; n * m];
+    for l in 0..k {
+        let arow = &a[l * a_row..][..m];
+        for (j, accj) in acc.chunks_exact_mut(m).enumerate() {
+            let blj = b[l * b_strides[0] + j * b_strides[1]];
+            for (s, &v) in accj.iter_mut().zip(arow) {
+                *s += v * blj;
+            }
+        }
+    }
+    for (i, row) in c.chunks_exact_mut(n).enumerate() {
+        for (j, o) in row.iter_mut().enumerate() {
+            let v = acc[j * m + i];
+            *o = if accumulate { *o + v } else { v };
+        }
     }
 }
 
