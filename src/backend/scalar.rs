@@ -149,7 +149,11 @@ macro_rules! impl_scalar {
                 csc: isize,
             ) {
                 // gemm computes dst = alpha·dst + beta·lhs·rhs (column stride first).
-                let par = if gemm_threaded(m, n, k) { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+                let par = if gemm_threaded(m, n, k) && !SERIAL.get() {
+                    gemm::Parallelism::Rayon(0)
+                } else {
+                    gemm::Parallelism::None
+                };
                 let read_dst = beta != 0.0;
                 gemm::gemm(
                     m, n, k, c, csc, rsc, read_dst, a, csa, rsa, b, csb, rsb, beta, alpha, false, false, false, par,
@@ -157,6 +161,20 @@ macro_rules! impl_scalar {
             }
         }
     };
+}
+
+thread_local! {
+    /// Set by [`serial_products`]: this thread's products stay on it.
+    static SERIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with every product it starts on this thread kept on this thread (`gemm_raw` does
+/// not split them over the pool): for callers that already give each thread its own products.
+pub fn serial_products<R>(f: impl FnOnce() -> R) -> R {
+    let was = SERIAL.replace(true);
+    let r = f();
+    SERIAL.set(was);
+    r
 }
 
 /// Whether one product runs on the pool's threads: from 64 rows and 16M multiply-adds (about

@@ -377,9 +377,16 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         // in all: below, waking a sleeping worker costs about what it saves. The small networks'
         // twin critics (2 x 8M) took the most wake-ups of a small RSAC update on 2 threads;
         // serial, the update went from 13.0 to 12.4 ms (medians of 5-7 alternating runs).
+        // Modules big enough to be threaded one by one go to the threads whole too when they
+        // share out evenly (twin critics on two cores): each product then runs on one core
+        // from start to end, with no splitting and joining (session 9: the 2-thread twin-critic
+        // BPTT's weight gradients took 1.7x less than on one thread when split, not 2x).
         let work = geo.modules * m * n * k.max(1);
-        if geo.modules > 1 && m * n > 0 && !super::scalar::gemm_threaded(m, n, k) && work >= 1 << 25 {
-            outs.par_chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
+        let threads = rayon::current_num_threads();
+        let whole = !super::scalar::gemm_threaded(m, n, k)
+            || (threads > 1 && (geo.modules.is_multiple_of(threads) || geo.modules >= 4 * threads));
+        if geo.modules > 1 && m * n > 0 && whole && work >= 1 << 25 {
+            outs.par_chunks_mut(m * n).enumerate().for_each(|(md, c)| super::scalar::serial_products(|| one(md, c)));
         } else if m * n > 0 {
             outs.chunks_mut(m * n).enumerate().for_each(|(md, c)| one(md, c));
         }
