@@ -98,9 +98,19 @@ impl Rnn {
 
     /// Layer outputs `[M, T, B, H]` of the last forward over `t` steps of `b` sequences (a
     /// contiguous copy of `hs[1..]`: one dispatch for every module count, so batching seeds
-    /// adds no dispatches).
-    fn outputs<B: Backend>(&self, lw: &LayerWork<B>, t: usize, b: usize) -> B::Tensor {
-        lw.out.sub(0, &[self.modules, t, b, self.hidden])
+    /// adds no dispatches). One module's `hs[1..]` is contiguous already: on the CPU, where a
+    /// view costs nothing and the copy 2 MB at the paper's size, that is what is returned.
+    fn outputs<B: Backend>(&self, be: &B, lw: &LayerWork<B>, t: usize, b: usize) -> B::Tensor {
+        if self.states_in_place(be) {
+            lw.hs.sub(b * self.hidden, &[1, t, b, self.hidden])
+        } else {
+            lw.out.sub(0, &[self.modules, t, b, self.hidden])
+        }
+    }
+
+    /// Whether `outputs` and BPTT's `h_prev` are views of `hs` rather than copies.
+    fn states_in_place<B: Backend>(&self, be: &B) -> bool {
+        self.modules == 1 && be.is_cpu()
     }
 
     pub fn work<B: Backend>(&self, be: &B, t_max: usize, b_max: usize) -> RnnWork<B> {
@@ -195,9 +205,11 @@ impl Rnn {
             };
             be.rnn_layer_forward(&shape, &inp, &ps.value(&self.name("weight_ih", l)), proj_bias, &f);
             // contiguous outputs [M, T, B, H] for the next layer and the heads
-            let out = self.outputs(lw, t, b);
-            let after_first = hs.sub(bh, &[m * seq - bh]);
-            be.copy_blocks(Some(&after_first), &out, &Blocks::rows(m, t * bh, seq, t * bh));
+            let out = self.outputs(be, lw, t, b);
+            if !self.states_in_place(be) {
+                let after_first = hs.sub(bh, &[m * seq - bh]);
+                be.copy_blocks(Some(&after_first), &out, &Blocks::rows(m, t * bh, seq, t * bh));
+            }
             if let Some(st) = state {
                 let last = hs.sub(t * bh, &[m * seq - t * bh]);
                 be.copy_blocks(Some(&last), &st.h[l], &Blocks::rows(m, bh, seq, bh));
@@ -258,15 +270,20 @@ impl Rnn {
             let (in_dim, input) = if l == 0 {
                 (self.input, x.reshape(&[x.len() / (t * b * self.input), t * b, self.input]))
             } else {
-                (h, self.outputs(&w.layers[l - 1], t, b).reshape(&[m, t * b, h]))
+                (h, self.outputs(be, &w.layers[l - 1], t, b).reshape(&[m, t * b, h]))
             };
             // input weights: dW_ih += dxpᵀ·x (all steps at once; the biases' came with BPTT)
             be.gemm(&dxp, &input, None, &ps.grad(&self.name("weight_ih", l)), Gemm::tn().accumulate());
             // recurrent weights: dW_hh += daᵀ·h_prev (h_prev = hs[0..T] of every module, gathered
             // contiguous: one product for all modules)
             let gw = ps.grad(&self.name("weight_hh", l));
-            let hp = lw.hprev.sub(0, &[m, t * b, h]);
-            be.copy_blocks(Some(&hs), &hp, &Blocks::rows(m, t * b * h, (t + 1) * b * h, t * b * h));
+            let hp = if self.states_in_place(be) {
+                hs.sub(0, &[m, t * b, h])
+            } else {
+                let hp = lw.hprev.sub(0, &[m, t * b, h]);
+                be.copy_blocks(Some(&hs), &hp, &Blocks::rows(m, t * b * h, (t + 1) * b * h, t * b * h));
+                hp
+            };
             be.gemm(&rec.reshape(&[m, t * b, gh]), &hp, None, &gw, Gemm::tn().accumulate());
             // gradient of the input: the layer below's output, or the caller's dx
             let w_ih = ps.value(&self.name("weight_ih", l));
