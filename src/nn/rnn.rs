@@ -123,8 +123,9 @@ impl Rnn {
                 cs: be.zeros(&[m * (t_max + 1) * b_max * h]),
                 cache: be.zeros(&[(m * n * self.cell.cache_width() * h).max(1)]),
                 bias: be.zeros(&[m * gh]),
-                out: be.zeros(&[m * n * h]),
-                hprev: be.zeros(&[m * n * h]),
+                // views of hs instead (`states_in_place`): nothing to hold
+                out: be.zeros(&[if self.states_in_place(be) { 1 } else { m * n * h }]),
+                hprev: be.zeros(&[if self.states_in_place(be) { 1 } else { m * n * h }]),
                 dxp: be.zeros(&[m * n * gh]),
                 da: be.zeros(&[m * n * gh]),
                 carry: be.zeros(&[m * b_max * h]),

@@ -101,6 +101,9 @@ pub(crate) enum Pack {
     /// The block's columns of `W` (the backward `da·W_hh`, K = G·H):
     /// `p[c0·G·H + r·nc + u] = W[r][j0 + c0 + u]`.
     Backward,
+    /// `Wᵀ` whole (block = cols): `p[c·rows + r] = W[r][c]`; a narrow
+    /// input's `W_ihᵀ` for the steps that project it themselves (`rnn_layer_forward`).
+    Transposed,
 }
 
 /// Columns of one step product (see `rnn.rs`): fixed, so that every plan makes the same calls
@@ -177,6 +180,13 @@ impl<T: Scalar> CpuBackend<T> {
             for c0 in (0..n).step_by(GEMM_COLS) {
                 let nc = GEMM_COLS.min(n - c0);
                 match pack {
+                    Pack::Transposed => {
+                        for u in c0..c0 + nc {
+                            for (r, v) in d[u * rows..][..rows].iter_mut().enumerate() {
+                                *v = s[r * h + u];
+                            }
+                        }
+                    }
                     Pack::Backward => {
                         let d = &mut d[c0 * rows..][..rows * nc];
                         for (r, d) in d.chunks_exact_mut(nc).enumerate() {

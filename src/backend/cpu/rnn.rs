@@ -299,24 +299,14 @@ pub(super) fn forward<T: Scalar>(
     let (xp, bias) = (f.xp.r(), f.b_hh.r());
     let x = input.as_ref().map(|i| i.x.r());
     let b_ih = input.as_ref().and_then(|i| i.b_ih.map(|b| b.r()));
-    // W_ihᵀ per module (a few KB for the narrow inputs folded here)
+    // W_ihᵀ per module (a few KB for the narrow inputs folded here), cached like W_hh's copies
     let (width, w_ih_t) = match &input {
         Some(i) => {
             let width = i.w_ih.len() / (m * gh);
             assert_eq!(i.w_ih.len(), m * gh * width, "rnn w_ih: {:?} for {s:?}", i.w_ih.shape);
-            let w = i.w_ih.r();
-            let w = &w[i.w_ih.range()];
-            let mut t = vec![T::ZERO; m * width * gh];
-            for md in 0..m {
-                for r in 0..gh {
-                    for c in 0..width {
-                        t[(md * width + c) * gh + r] = w[(md * gh + r) * width + c];
-                    }
-                }
-            }
-            (width, t)
+            (width, be.packed(i.w_ih, m, gh, width, Pack::Transposed, width))
         }
-        None => (0, Vec::new()),
+        None => (0, Default::default()),
     };
     let folded = input.as_ref().map(|i| {
         let per_module = s.steps * s.batch * width;
@@ -427,15 +417,14 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     }
     let bias = |k: usize| &ctx.bias[md * gh + k * h + j0..][..n];
     for r in 0..b {
-        // this row's projections: from xp, or made here from the input
-        let (xv, xo): (&[T], usize) = match &ctx.input {
-            None => (ctx.xp, ((md * tt + t) * b + r) * gh + j0),
+        // this row's projections (start, gate stride): from xp, or made here from the input
+        let (xv, xo, stride): (&[T], usize, usize) = match &ctx.input {
+            None => (ctx.xp, ((md * tt + t) * b + r) * gh + j0, h),
             Some(inp) => {
-                project_row::<T, FMA>(inp, md, t * b + r, gh, h, j0, xs);
-                (xs, 0)
+                project_row(inp, md, t * b + r, gh, h, j0, xs);
+                (xs, 0, n)
             }
         };
-        let stride = if ctx.input.is_some() { n } else { h };
         let x = |k: usize| &xv[xo + k * stride..][..n];
         let ar = &mut a[r * wd * n..(r + 1) * wd * n];
         let hn = unsafe { ctx.hs.get_mut(state(md, t + 1) + r * h + j0, n) };
@@ -473,15 +462,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
 /// `out[k·n + j] = b_ih + Σ_i x[i]·W_ih[k·H + j0 + j][i]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn project_row<T: Scalar, const FMA: bool>(
-    inp: &Folded<'_, T>,
-    md: usize,
-    row: usize,
-    gh: usize,
-    h: usize,
-    j0: usize,
-    out: &mut [T],
-) {
+fn project_row<T: Scalar>(inp: &Folded<'_, T>, md: usize, row: usize, gh: usize, h: usize, j0: usize, out: &mut [T]) {
     let n = out.len() / (gh / h);
     let xrow = &inp.x[md * inp.module_stride + row * inp.width..][..inp.width];
     for (k, o) in out.chunks_exact_mut(n).enumerate() {
