@@ -59,6 +59,25 @@ pub trait Scalar:
     fn sigmoid_in<const FMA: bool>(self) -> Self {
         Self::ONE / (Self::ONE + (-self).act_exp_in::<FMA>())
     }
+    /// A recurrent step's product: `C[i·ldc + j] = Σ_l A[i·lda + l]·P[l·n + j]` for `i < m`,
+    /// `j < n`, `l < k`, with `P` a packed `[k][n]` panel (`n ≤ 64`). The same arithmetic as
+    /// `gemm_raw` (bit for bit); f32 on AVX-512 calls gemm's microkernels directly, which spares
+    /// the crate's per-call dispatch, planning and allocations (the steps make ~50 000 of these
+    /// calls per RSAC update; 5 % off the products, session 10).
+    ///
+    /// # Safety
+    /// As `gemm_raw`: every addressed element exists, C overlaps neither A nor P.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn step_product(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: *const Self,
+        lda: usize,
+        p: *const Self,
+        c: *mut Self,
+        ldc: usize,
+    );
     /// `C = alpha·A·B + beta·C` with arbitrary strides (row-major `m×k` times `k×n`).
     ///
     /// # Safety
@@ -84,7 +103,7 @@ pub trait Scalar:
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $name:expr, $exp:path, $tanh:path, $exp_in:ident, $tanh_in:ident) => {
+    ($t:ty, $name:expr, $exp:path, $tanh:path, $exp_in:ident, $tanh_in:ident, $step:ident) => {
         impl Scalar for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -131,6 +150,18 @@ macro_rules! impl_scalar {
             }
             fn min(self, o: Self) -> Self {
                 <$t>::min(self, o)
+            }
+            unsafe fn step_product(
+                m: usize,
+                k: usize,
+                n: usize,
+                a: *const Self,
+                lda: usize,
+                p: *const Self,
+                c: *mut Self,
+                ldc: usize,
+            ) {
+                $step(m, k, n, a, lda, p, c, ldc)
             }
             unsafe fn gemm_raw(
                 m: usize,
@@ -186,8 +217,88 @@ pub fn gemm_threaded(m: usize, n: usize, k: usize) -> bool {
     m >= 64 && m * n * k >= 1 << 24
 }
 
-impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, exp_f32, tanh_f32);
-impl_scalar!(f64, "f64", f64::exp, f64::tanh, exact_exp, exact_tanh);
+impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, exp_f32, tanh_f32, step_product_f32);
+impl_scalar!(f64, "f64", f64::exp, f64::tanh, exact_exp, exact_tanh, step_product_gemm);
+
+/// `Scalar::step_product` through `gemm_raw`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn step_product_gemm<T: Scalar>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: *const T,
+    lda: usize,
+    p: *const T,
+    c: *mut T,
+    ldc: usize,
+) {
+    T::gemm_raw(m, k, n, T::ONE, a, lda as isize, 1, p, n as isize, 1, T::ZERO, c, ldc as isize, 1)
+}
+
+/// `Scalar::step_product` for f32: on AVX-512, the microkernels `gemm` itself would run, with
+/// its blocking for such a call (the problem transposed so that the panel's `n` units are the
+/// microkernel's rows, 16 per vector; the batch rows 6 at a time; `k` in blocks of 512, the
+/// later blocks added to the first), so the results are `gemm_raw`'s bit for bit
+/// (`step_products_match_gemm`). Other shapes (one batch row: acting) and CPUs take `gemm_raw`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn step_product_f32(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: *const f32,
+    lda: usize,
+    p: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    // (gemm takes other paths for one row (a matrix-vector product) and for k ≤ 2)
+    if (2..=64).contains(&m) && n.is_multiple_of(16) && (16..=64).contains(&n) && k > 2 && avx512() {
+        let kernels = &gemm_f32::microkernel::avx512f::f32::UKR[n / 16 - 1];
+        let mut depth = 0;
+        while depth < k {
+            let kb = (k - depth).min(512);
+            // the first block overwrites C, the others add to it (gemm's alpha = 0, then 1)
+            let (alpha, status) = if depth == 0 { (0.0, 0) } else { (1.0, 1) };
+            let lhs = p.add(depth * n);
+            let mut r0 = 0;
+            while r0 < m {
+                let nr = (m - r0).min(6);
+                // (m, n, k, dst, lhs, rhs, dst_cs, dst_rs, lhs_cs, rhs_rs, rhs_cs, alpha, beta,
+                // alpha_status, conj_dst, conj_lhs, conj_rhs, next_lhs)
+                kernels[nr - 1](
+                    n,
+                    nr,
+                    kb,
+                    c.add(r0 * ldc),
+                    lhs,
+                    a.add(r0 * lda + depth),
+                    ldc as isize,
+                    1,
+                    n as isize,
+                    1,
+                    lda as isize,
+                    alpha,
+                    1.0,
+                    status,
+                    false,
+                    false,
+                    false,
+                    lhs,
+                );
+                r0 += nr;
+            }
+            depth += kb;
+        }
+        return;
+    }
+    step_product_gemm(m, k, n, a, lda, p, c, ldc)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn avx512() -> bool {
+    std::is_x86_feature_detected!("avx512f")
+}
 
 #[inline(always)]
 fn exact_exp<const FMA: bool>(x: f64) -> f64 {

@@ -396,23 +396,17 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_forward verified; `a` is this thread's scratch.
             unsafe {
-                T::gemm_raw(
+                T::step_product(
                     b,
                     h,
                     nc,
-                    T::ONE,
                     h_prev.as_ptr(),
-                    h as isize,
-                    1,
+                    h,
                     panel[(k * n + c0) * h..].as_ptr(),
-                    nc as isize,
-                    1,
-                    T::ZERO,
                     a[k * n + c0..].as_mut_ptr(),
-                    (wd * n) as isize,
-                    1,
-                );
-            }
+                    wd * n,
+                )
+            };
         }
     }
     let bias = |k: usize| &ctx.bias[md * gh + k * h + j0..][..n];
@@ -679,23 +673,8 @@ fn backward_task_body<T: Scalar, const FMA: bool>(
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
             unsafe {
-                T::gemm_raw(
-                    b,
-                    gh,
-                    nc,
-                    T::ONE,
-                    src.as_ptr(),
-                    gh as isize,
-                    1,
-                    panel[c0 * gh..].as_ptr(),
-                    nc as isize,
-                    1,
-                    T::ZERO,
-                    dh[c0..].as_mut_ptr(),
-                    n as isize,
-                    1,
-                );
-            }
+                T::step_product(b, gh, nc, src.as_ptr(), gh, panel[c0 * gh..].as_ptr(), dh[c0..].as_mut_ptr(), n)
+            };
         }
     } else {
         dh.fill(T::ZERO);
