@@ -570,3 +570,46 @@ fn an_update_on_wgpu_is_one_write_one_submission_and_no_readback() {
         }
     }
 }
+
+/// RSAC runs its actor's head once over all T+1 steps of the actor's summaries, for the TD
+/// target's next actions (steps 1..=T) and the actor step (steps 0..T) together, its backward
+/// over every step with the last one's gradient zero (`Agent::actor_head_once`). The reference
+/// runs the head once for each. Both ways (f64), every update's losses, Q values and
+/// temperature agree to rounding, and so does every weight after three updates (to Adam's
+/// amplification of rounding: its steps are normalised gradients), and the actor did move.
+/// RSAC-Share must not take the shortcut (its next actions read the target summarizer's
+/// features): with it, the second update's critic loss was 5e-5 off.
+#[test]
+fn one_actor_head_pass_equals_two() {
+    let be = Be::new();
+    let (od, ad, t) = (3, 2, 6);
+    let mut rng = Rng::fresh("actor head once");
+    for id in ["rsac", "rsac-share"] {
+        let seed = rng.next_u64();
+        let mut agents =
+            [Agent::new(&be, small(id), od, ad, t, 3, seed), Agent::new(&be, small(id), od, ad, t, 3, seed)];
+        agents[1].actor_head_once = false;
+        let before = weights(&be, &agents[0], "actor");
+        for u in 0..3 {
+            let batch = episodes(&mut rng, t, 4, od, ad, 0.0);
+            let s: Vec<Vec<f64>> = agents
+                .iter_mut()
+                .map(|a| {
+                    let s = a.update(&be, &batch).unwrap();
+                    vec![s.qf1_loss, s.qf2_loss.unwrap(), s.qf1_values, s.actor_loss.unwrap(), s.alpha.unwrap()]
+                })
+                .collect();
+            assert_close(&format!("{id} update {u}: losses, Q, alpha"), &s[0], &s[1], 1e-12);
+        }
+        let (once, twice) = (agents[0].params(), agents[1].params());
+        assert_eq!(once.len(), twice.len());
+        for ((role, p1), (_, p2)) in once.iter().zip(&twice) {
+            let (w1, w2) = (p1.to_host(&be), p2.to_host(&be));
+            for (name, (_, v1)) in &w1 {
+                assert_close(&format!("{id} {role} {name}"), v1, &w2[name].1, 1e-6);
+            }
+        }
+        let after = weights(&be, &agents[0], "actor");
+        assert!(before.iter().any(|(k, (_, v))| v != &after[k].1), "{id}: the actor did not train");
+    }
+}

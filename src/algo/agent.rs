@@ -188,6 +188,10 @@ pub struct Agent<B: Backend> {
     pub act_dim: usize,
     /// Seeds batched in the module dimension.
     pub seeds: usize,
+    /// RSAC runs its actor's head once over all T+1 steps, for the TD target's next actions and
+    /// the actor step together (default); false: once for each, as the reference does
+    /// (`one_actor_head_pass_equals_two` compares the two).
+    pub actor_head_once: bool,
     /// Encoder input: observation (and previous action when `prev_action`).
     in_dim: usize,
     t_max: usize,
@@ -224,6 +228,10 @@ pub struct Agent<B: Backend> {
     dxq: B::Tensor,
     dout: B::Tensor,
     dfeat_head: B::Tensor,
+    /// RSAC's actor head over all T+1 steps: the rows the TD target or the actor step
+    /// reads, contiguous `[S, T·B, 2·act]`, and the loss gradient of every step `[S, (T+1)·B, 2·act]`.
+    head_rows: B::Tensor,
+    dout_all: B::Tensor,
     /// Current / next rows of every seed's summaries, contiguous.
     cur: B::Tensor,
     next: B::Tensor,
@@ -387,12 +395,13 @@ impl<B: Backend> Agent<B> {
             Encoder::Shared => (None, None, encs.next()),
         };
         let rows = t_max * b_max;
+        // (RSAC runs its actor's head over all T+1 steps: `whole_head` in `update_seeds`)
         let actor = Head::new(
             be,
             widen_mlp(actor_mlp.unwrap()),
             ParamsBuilder::stack(actor_parts).build(be),
             cfg.rule != Rule::Sac,
-            rows,
+            (t_max + 1) * b_max,
         );
         let critic =
             Head::new(be, widen_mlp(critic_mlp.unwrap()), ParamsBuilder::stack(critic_parts).build(be), true, rows);
@@ -424,6 +433,8 @@ impl<B: Backend> Agent<B> {
             dq: z(ns * nq * rows),
             dxq: z(ns * nq * rows * fa),
             dout: z(ns * rows * actor_out),
+            head_rows: z(ns * rows * actor_out),
+            dout_all: z(ns * (t_max + 1) * b_max * actor_out),
             dfeat_head: z(ns * rows * feat),
             cur: z(ns * rows * feat),
             next: z(ns * rows * feat),
@@ -434,6 +445,7 @@ impl<B: Backend> Agent<B> {
             obs_dim,
             act_dim,
             seeds: ns,
+            actor_head_once: true,
             in_dim,
             t_max,
             b_max,
@@ -486,7 +498,22 @@ impl<B: Backend> Agent<B> {
     /// Rows of steps `first .. first + T` of every seed's module of `h` (`[S, T+1, B, f]`) as
     /// one `[S, T·B, f]` tensor, copied into `dst` (one dispatch, whatever the seed count).
     fn seq_rows(&self, be: &B, h: &B::Tensor, first: usize, t: usize, b: usize, dst: &B::Tensor) -> B::Tensor {
-        let (ns, f, n) = (self.seeds, self.feat_dim(), t * b);
+        Self::rows_of(be, self.seeds, self.feat_dim(), h, first, t, b, dst)
+    }
+
+    /// `seq_rows` of any width `f`: `h` is `[S, T+1, B, f]`.
+    #[allow(clippy::too_many_arguments)]
+    fn rows_of(
+        be: &B,
+        ns: usize,
+        f: usize,
+        h: &B::Tensor,
+        first: usize,
+        t: usize,
+        b: usize,
+        dst: &B::Tensor,
+    ) -> B::Tensor {
+        let n = t * b;
         let src = h.sub(first * b * f, &[h.len() - first * b * f]);
         let dst = dst.sub(0, &[ns, n, f]);
         be.copy_blocks(Some(&src), &dst, &Blocks::rows(ns, n * f, (t + 1) * b * f, n * f));
@@ -660,23 +687,38 @@ impl<B: Backend> Agent<B> {
             (Encoder::Shared, _) => h_q_targ.clone(),
         };
 
+        // RSAC, when its actor steps: the actor's head once over all T+1 steps of its own
+        // summaries. The next actions of the TD target need steps 1..=T of them and the actor
+        // step steps 0..T, through the same weights (the actor steps last), so one pass serves
+        // both (the reference makes two); the actor's backward then runs over every step, the
+        // last one's gradient zero. (RSAC-Share's next actions read the target summarizer's
+        // features instead.)
+        let once = self.actor_head_once && rule == Rule::Sac && enc_kind == Encoder::PerNetwork && actor_steps;
+        let whole_head = once.then(|| {
+            let x = h_pi.reshape(&[ns, (t + 1) * b, f]);
+            self.actor.mlp.forward(be, &self.actor.ps, &x, (t + 1) * b, &self.actor.work)
+        });
+
         // 2. target y = r + γ(1−d)(min_k Q'_k(h'_next, a') − α log π(a'|h_next))
-        let next_in = self.seq_rows(be, &h_pi_targ, 1, t, b, &self.next);
+        let next_in = || self.seq_rows(be, &h_pi_targ, 1, t, b, &self.next);
         let eps = self.eps.sub(0, &[ns, n, ad]);
         let a_buf = self.act_next.sub(0, &[ns, n, ad]);
         let logp_next = self.logp_next.sub(0, &[ns, n]);
         let (a_next, soft) = match rule {
             Rule::Ddpg => {
-                (self.actor.mlp.forward(be, self.actor.targ.as_ref().unwrap(), &next_in, n, &self.actor.aux), None)
+                (self.actor.mlp.forward(be, self.actor.targ.as_ref().unwrap(), &next_in(), n, &self.actor.aux), None)
             }
             Rule::Td3 => {
-                let mu = self.actor.mlp.forward(be, self.actor.targ.as_ref().unwrap(), &next_in, n, &self.actor.aux);
+                let mu = self.actor.mlp.forward(be, self.actor.targ.as_ref().unwrap(), &next_in(), n, &self.actor.aux);
                 be.randn_streams(&eps, &self.noise_keys, noise_counter(self.updates, Noise::Target));
                 be.smooth_action(&mu, &eps, cfg.target_noise, cfg.target_noise_clip, &a_buf);
                 (a_buf, None)
             }
             Rule::Sac => {
-                let head = self.actor.mlp.forward(be, &self.actor.ps, &next_in, n, &self.actor.aux);
+                let head = match &whole_head {
+                    Some(all) => Self::rows_of(be, ns, self.actor.mlp.outputs(), all, 1, t, b, &self.head_rows),
+                    None => self.actor.mlp.forward(be, &self.actor.ps, &next_in(), n, &self.actor.aux),
+                };
                 be.randn_streams(&eps, &self.noise_keys, noise_counter(self.updates, Noise::Target));
                 be.squash(&sh, &head, &eps, &a_buf, &logp_next);
                 (a_buf, Some(&logp_next))
@@ -704,7 +746,7 @@ impl<B: Backend> Agent<B> {
 
         // 4. actor (TD3: every policy_delay updates), and 5. SAC's temperature
         if actor_steps {
-            self.actor_step(be, &sh, &h_q, &h_pi, &bt, t, b);
+            self.actor_step(be, &sh, &h_q, &h_pi, whole_head.as_ref(), &bt, t, b);
         }
 
         // 6. targets: every update (DDPG, SAC) or with the actor (TD3)
@@ -773,6 +815,7 @@ impl<B: Backend> Agent<B> {
         sh: &LossShape,
         h_q: &B::Tensor,
         h_pi: &B::Tensor,
+        whole_head: Option<&B::Tensor>,
         bt: &BatchViews<B>,
         t: usize,
         b: usize,
@@ -780,8 +823,16 @@ impl<B: Backend> Agent<B> {
         let (ns, n, ad, f, nq) = (self.seeds, t * b, self.act_dim, self.feat_dim(), self.cfg.critics());
         let cfg = self.cfg.clone();
         let sac = cfg.rule == Rule::Sac;
-        let cur_in = self.seq_rows(be, h_pi, 0, t, b, &self.cur);
-        let head = self.actor.mlp.forward(be, &self.actor.ps, &cur_in, n, &self.actor.work);
+        let width = self.actor.mlp.outputs();
+        // the head's input: steps 0..T of the summaries, or all T+1 with `whole_head`
+        let (rows, x) = match whole_head {
+            Some(_) => ((t + 1) * b, h_pi.reshape(&[ns, (t + 1) * b, f])),
+            None => (n, self.seq_rows(be, h_pi, 0, t, b, &self.cur)),
+        };
+        let head = match whole_head {
+            Some(all) => Self::rows_of(be, ns, width, all, 0, t, b, &self.head_rows),
+            None => self.actor.mlp.forward(be, &self.actor.ps, &x, n, &self.actor.work),
+        };
         // SAC: a fresh sample a ~ π(·|h) and its log-probability; DDPG/TD3: a = μ(h)
         let (eps, logp) = (self.eps.sub(0, &[ns, n, ad]), self.logp.sub(0, &[ns, n]));
         let a_pi = if sac {
@@ -805,23 +856,36 @@ impl<B: Backend> Agent<B> {
         let dout = self.dout.sub(0, &[ns, n, if sac { 2 * ad } else { ad }]);
         let through = sac.then_some(SacGrad { head: &head, eps: &eps, a: &a_pi, log_alpha: &self.log_alpha, w: &bt.w });
         be.actor_grad(sh, &dxa, through, &dout);
+        // over every step (`whole_head`): the last one's gradient is zero
+        let dout = match whole_head {
+            Some(_) => {
+                let all = self.dout_all.sub(0, &[ns, rows, width]);
+                be.copy_blocks(Some(&dout), &all, &Blocks::rows(ns, n * width, n * width, rows * width));
+                be.copy_blocks(
+                    None,
+                    &all.sub(n * width, &[ns * rows * width - n * width]),
+                    &Blocks::rows(ns, b * width, 0, rows * width),
+                );
+                all
+            }
+            None => dout,
+        };
         self.actor.ps.zero_grads(be);
-        let dfeat = self.dfeat_head.sub(0, &[ns, n, f]);
         let actor_has_enc = cfg.encoder == Encoder::PerNetwork;
-        self.actor.mlp.backward(
-            be,
-            &self.actor.ps,
-            &cur_in,
-            n,
-            &self.actor.work,
-            &dout,
-            actor_has_enc.then_some(&dfeat),
-        );
+        // the summaries' gradient: straight into the encoder's `[S, T+1, B, f]` over every
+        // step, else rows 0..T, then the last step's zeros
+        let dfeat = match (whole_head, self.actor_enc.as_ref()) {
+            (Some(_), Some(enc)) => enc.dfeat.sub(0, &[ns, rows, f]),
+            _ => self.dfeat_head.sub(0, &[ns, n, f]),
+        };
+        self.actor.mlp.backward(be, &self.actor.ps, &x, rows, &self.actor.work, &dout, actor_has_enc.then_some(&dfeat));
         if let Some(enc) = self.actor_enc.as_mut() {
             let full = enc.dfeat.sub(0, &[ns, t + 1, b, f]);
             let seq = (t + 1) * b * f;
-            be.copy_blocks(Some(&dfeat), &full, &Blocks::rows(ns, n * f, n * f, seq));
-            be.copy_blocks(None, &full.sub(n * f, &[ns * seq - n * f]), &Blocks::rows(ns, b * f, 0, seq));
+            if whole_head.is_none() {
+                be.copy_blocks(Some(&dfeat), &full, &Blocks::rows(ns, n * f, n * f, seq));
+                be.copy_blocks(None, &full.sub(n * f, &[ns * seq - n * f]), &Blocks::rows(ns, b * f, 0, seq));
+            }
             enc.ps.zero_grads(be);
             enc.rnn.backward(be, &enc.ps, &bt.obs, t + 1, b, &enc.work, None, &full, None);
             Self::adam(be, &mut enc.ps, cfg.encoder_lr.unwrap_or(cfg.lr), &self.clip);
