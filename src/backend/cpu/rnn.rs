@@ -80,7 +80,9 @@ impl Plan {
         // the GEMM gets slower
         let mut blocks = if threads == 1 { 1 } else { (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1) };
         // a thread's weights past half its L2: tasks of about L2/8 (but not under 32 units)
-        if s.modules * module_bytes / threads > l2 / 2 {
+        // (one thread runs the modules one after the other: one module's weights stay in cache)
+        let resident = if threads == 1 { module_bytes } else { s.modules * module_bytes / threads };
+        if resident > l2 / 2 {
             blocks = blocks.max(module_bytes.div_ceil(l2 / 8).min(s.hidden / 32).max(1));
         }
         let threads = threads.min(s.modules * blocks);
@@ -119,6 +121,22 @@ fn run_steps<S>(
         |k: u64, first: usize, end: usize| (first..end).map(move |i| if k % 2 == 1 { first + end - 1 - i } else { i });
     if plan.threads == 1 {
         let mut sc = scratch();
+        // Several modules (twin critics, seeds) one after the other, each through all its
+        // steps: the modules do not depend on each other, and one module's weights stay in
+        // the L2 from step to step where all of them, step after step, would not (twin
+        // critics, 2 x 1 MB a layer: their unroll 0.87-0.95x, RSAC 0.92-0.94x; session 10).
+        if plan.modules > 1 {
+            let steps: Vec<usize> = steps.collect();
+            let per = n / plan.modules;
+            for md in 0..plan.modules {
+                for (k, &t) in (0..).zip(&steps) {
+                    for i in serpentine(k, md * per, (md + 1) * per) {
+                        task(t, i, &mut sc);
+                    }
+                }
+            }
+            return;
+        }
         for (k, t) in (0..).zip(steps) {
             for i in serpentine(k, 0, n) {
                 task(t, i, &mut sc);
