@@ -53,7 +53,8 @@ impl<T> Shared<T> {
 /// `[H, G·H]` layout put every task's rows 4 KiB apart, half the sets of a 1 MiB L2 for
 /// half a row). When a thread's share of a step's weights is more than half its L2 (one
 /// thread on one 2x256 LSTM with 1 MiB of L2, or several modules), its tasks are made small
-/// (about L2/8 each): run in reverse every other step, the ones last run are still in cache.
+/// (about L2/8 each, `GEMM_COLS` units at least): run in reverse every other step, the ones
+/// last run are still in cache.
 /// Every product is made of the same `GEMM_COLS`-column calls whatever the blocks, so the
 /// results do not depend on the plan (threads, modules, cache size).
 pub(super) struct Plan {
@@ -79,11 +80,13 @@ impl Plan {
         // about 4 tasks per thread so that shares even out, but no block under 64 units, where
         // the GEMM gets slower
         let mut blocks = if threads == 1 { 1 } else { (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1) };
-        // a thread's weights past half its L2: tasks of about L2/8 (but not under 32 units)
+        // a thread's weights past half its L2: tasks of about L2/8, but not under GEMM_COLS
+        // units (1 MiB L2: 32-unit tasks ran gemm's 32-row microkernels, and the one-thread
+        // unroll took 1.12-1.36x the time of one block; session 11)
         // (one thread runs the modules one after the other: one module's weights stay in cache)
         let resident = if threads == 1 { module_bytes } else { s.modules * module_bytes / threads };
         if resident > l2 / 2 {
-            blocks = blocks.max(module_bytes.div_ceil(l2 / 8).min(s.hidden / 32).max(1));
+            blocks = blocks.max(module_bytes.div_ceil(l2 / 8).min(s.hidden / GEMM_COLS).max(1));
         }
         let threads = threads.min(s.modules * blocks);
         Plan { threads, modules: s.modules, blocks, block: s.hidden.div_ceil(blocks), hidden: s.hidden }
