@@ -196,6 +196,13 @@ impl<T: Scalar> CpuBackend<T> {
                     Pack::Forward(g) => {
                         for gi in 0..g {
                             let d = &mut d[(gi * n + c0) * h..][..h * nc];
+                            #[cfg(target_arch = "x86_64")]
+                            if simd::is_f32::<T>() && simd::available() {
+                                let units = &s[(gi * h + j0 + c0) * h..][..nc * h];
+                                // SAFETY: the CPU has AVX-512F; the lengths are checked inside
+                                unsafe { simd::transpose(simd::f32s(units), h, nc, h, simd::f32s_mut(d), nc) };
+                                continue;
+                            }
                             // 16 source rows (units) at a time, read along k while they stay in L1
                             for u0 in (0..nc).step_by(16) {
                                 for k in 0..h {

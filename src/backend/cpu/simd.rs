@@ -240,6 +240,75 @@ mod x86 {
         }
     }
 
+    /// `dst[k·ds + u] = src[u·ss + k]` for `u < rows`, `k < cols`: a transposed copy, in 16x16
+    /// tiles transposed in registers (four rounds of unpacks and lane shuffles), the edges
+    /// element by element. For the forward's packed `W_hhᵀ` (`CpuBackend::packed`): the
+    /// element-wise loop read 16 rows 1 KiB apart per 16 values written.
+    ///
+    /// # Safety
+    /// `src` holds `(rows − 1)·ss + cols` values, `dst` `(cols − 1)·ds + rows` (checked).
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn transpose(src: &[f32], ss: usize, rows: usize, cols: usize, dst: &mut [f32], ds: usize) {
+        if rows == 0 || cols == 0 {
+            return;
+        }
+        assert!(src.len() >= (rows - 1) * ss + cols && dst.len() >= (cols - 1) * ds + rows);
+        let (r16, c16) = (rows - rows % 16, cols - cols % 16);
+        let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
+        for u0 in (0..r16).step_by(16) {
+            for k0 in (0..c16).step_by(16) {
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (i, ri) in r.iter_mut().enumerate() {
+                    *ri = _mm512_loadu_ps(sp.add((u0 + i) * ss + k0));
+                }
+                // per 128-bit lane: pairs of rows interleaved
+                let mut t = [_mm512_setzero_ps(); 16];
+                for i in 0..8 {
+                    t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+                    t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+                }
+                // r[4i + j], lane L: column 4L + j of rows 4i..4i+4
+                let (lo, hi) = (
+                    |a: __m512, b: __m512| {
+                        _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
+                    },
+                    |a: __m512, b: __m512| {
+                        _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
+                    },
+                );
+                for i in 0..4 {
+                    r[4 * i] = lo(t[4 * i], t[4 * i + 2]);
+                    r[4 * i + 1] = hi(t[4 * i], t[4 * i + 2]);
+                    r[4 * i + 2] = lo(t[4 * i + 1], t[4 * i + 3]);
+                    r[4 * i + 3] = hi(t[4 * i + 1], t[4 * i + 3]);
+                }
+                // column 4L + j: lane L of r[j], r[4 + j], r[8 + j], r[12 + j]
+                for j in 0..4 {
+                    let x0 = _mm512_shuffle_f32x4::<0x44>(r[j], r[4 + j]);
+                    let x1 = _mm512_shuffle_f32x4::<0xEE>(r[j], r[4 + j]);
+                    let y0 = _mm512_shuffle_f32x4::<0x44>(r[8 + j], r[12 + j]);
+                    let y1 = _mm512_shuffle_f32x4::<0xEE>(r[8 + j], r[12 + j]);
+                    let out = [
+                        _mm512_shuffle_f32x4::<0x88>(x0, y0),
+                        _mm512_shuffle_f32x4::<0xDD>(x0, y0),
+                        _mm512_shuffle_f32x4::<0x88>(x1, y1),
+                        _mm512_shuffle_f32x4::<0xDD>(x1, y1),
+                    ];
+                    for (l, o) in out.into_iter().enumerate() {
+                        _mm512_storeu_ps(dp.add((k0 + 4 * l + j) * ds + u0), o);
+                    }
+                }
+            }
+        }
+        // the edges: columns past the last whole tile for every row, rows past it for the rest
+        for u in 0..rows {
+            let ks = if u < r16 { c16..cols } else { 0..cols };
+            for k in ks {
+                *dp.add(k * ds + u) = *sp.add(u * ss + k);
+            }
+        }
+    }
+
     #[cfg(test)]
     mod tests {
         use super::*;
@@ -281,6 +350,43 @@ mod x86 {
                 xs.push(0.5);
             }
             xs
+        }
+
+        #[test]
+        fn transpose_matches_a_plain_loop() {
+            if !available() {
+                eprintln!("no AVX-512F on this CPU: the f32 kernels are not used here");
+                return;
+            }
+            let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+            for (rows, cols, ss, ds) in [
+                (64, 256, 256, 64),
+                (16, 16, 16, 16),
+                (37, 45, 50, 41),
+                (5, 3, 3, 5),
+                (48, 17, 17, 48),
+                (32, 64, 256, 40),
+            ] {
+                let src: Vec<f32> = (0..(rows - 1) * ss + cols)
+                    .map(|_| {
+                        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                        (seed >> 40) as f32 - 8e6
+                    })
+                    .collect();
+                // poisoned: an element left unwritten stays NaN, one written outside stays NaN too
+                let mut dst = vec![f32::NAN; (cols - 1) * ds + rows];
+                unsafe { transpose(&src, ss, rows, cols, &mut dst, ds) };
+                for k in 0..cols {
+                    for u in 0..ds.min(dst.len() - k * ds) {
+                        let got = dst[k * ds + u];
+                        if u < rows {
+                            assert_eq!(got.to_bits(), src[u * ss + k].to_bits(), "{rows}x{cols}: [{k}][{u}]");
+                        } else {
+                            assert!(got.is_nan(), "{rows}x{cols}: [{k}][{u}] written outside the copy");
+                        }
+                    }
+                }
+            }
         }
 
         #[test]
