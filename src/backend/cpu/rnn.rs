@@ -77,16 +77,16 @@ impl Plan {
         let big = work >= 1 << 20 && steps >= 8;
         let many = s.modules >= 2 && work >= 1 << 18 && steps >= 8;
         let threads = if big || many { pool } else { 1 };
-        // about 4 tasks per thread so that shares even out, but no block under 64 units, where
-        // the GEMM gets slower
-        let mut blocks = if threads == 1 { 1 } else { (4 * threads).div_ceil(s.modules).min(s.hidden / 64).max(1) };
-        // a thread's weights past half its L2: tasks of about L2/8, but not under GEMM_COLS
-        // units (1 MiB L2: 32-unit tasks ran gemm's 32-row microkernels, and the one-thread
-        // unroll took 1.12-1.36x the time of one block; session 11)
+        // No block is ever under GEMM_COLS units: narrower ones run gemm's narrower, slower
+        // microkernels (1 MiB L2, 32-unit tasks: the one-thread unroll 1.12-1.36x; session 11).
+        let max_blocks = s.hidden / GEMM_COLS;
+        // about 4 tasks per thread so that shares even out
+        let mut blocks = if threads == 1 { 1 } else { (4 * threads).div_ceil(s.modules).min(max_blocks).max(1) };
+        // a thread's weights past half its L2: tasks of about L2/8
         // (one thread runs the modules one after the other: one module's weights stay in cache)
         let resident = if threads == 1 { module_bytes } else { s.modules * module_bytes / threads };
         if resident > l2 / 2 {
-            blocks = blocks.max(module_bytes.div_ceil(l2 / 8).min(s.hidden / GEMM_COLS).max(1));
+            blocks = blocks.max(module_bytes.div_ceil(l2 / 8).min(max_blocks).max(1));
         }
         let threads = threads.min(s.modules * blocks);
         Plan { threads, modules: s.modules, blocks, block: s.hidden.div_ceil(blocks), hidden: s.hidden }
