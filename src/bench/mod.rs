@@ -11,7 +11,22 @@ use std::time::Instant;
 
 /// Median of `samples` timings (seconds per call) of `f`, each sample calling it enough times
 /// to last about `target_s`. `sync` waits for queued work (GPU) and is part of the timing.
-pub fn median_time(mut f: impl FnMut(), mut sync: impl FnMut(), samples: usize, target_s: f64) -> f64 {
+pub fn median_time(f: impl FnMut(), sync: impl FnMut(), samples: usize, target_s: f64) -> f64 {
+    median_time_paired(f, sync, samples, target_s, None::<fn() -> anyhow::Result<f64>>).unwrap().0
+}
+
+/// `median_time`, with another program's samples (`other`: one sample, seconds per call)
+/// interleaved with ours, ABBA: its sample after ours at even samples, before at odd ones.
+/// A shared machine's speed drifts from minute to minute (±30 % on a 2-core VM); timed this
+/// way, both programs see the same drift and their ratio does not move with it. Returns the
+/// two medians.
+pub fn median_time_paired(
+    mut f: impl FnMut(),
+    mut sync: impl FnMut(),
+    samples: usize,
+    target_s: f64,
+    mut other: Option<impl FnMut() -> anyhow::Result<f64>>,
+) -> anyhow::Result<(f64, Option<f64>)> {
     // warm-up (pipeline compilation, first allocation) and calibration
     f();
     sync();
@@ -20,18 +35,26 @@ pub fn median_time(mut f: impl FnMut(), mut sync: impl FnMut(), samples: usize, 
     sync();
     let once = t0.elapsed().as_secs_f64().max(1e-7);
     let reps = ((target_s / once).floor() as usize).clamp(1, 10_000);
-    let mut times: Vec<f64> = (0..samples)
-        .map(|_| {
-            let t = Instant::now();
-            for _ in 0..reps {
-                f();
-            }
-            sync();
-            t.elapsed().as_secs_f64() / reps as f64
-        })
-        .collect();
-    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    times[times.len() / 2]
+    let (mut ours, mut theirs) = (Vec::with_capacity(samples), Vec::with_capacity(samples));
+    for i in 0..samples {
+        if let (Some(o), 1) = (other.as_mut(), i % 2) {
+            theirs.push(o()?);
+        }
+        let t = Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        sync();
+        ours.push(t.elapsed().as_secs_f64() / reps as f64);
+        if let (Some(o), 0) = (other.as_mut(), i % 2) {
+            theirs.push(o()?);
+        }
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    Ok((median(ours), other.is_some().then(|| median(theirs))))
 }
 
 /// The 1-minute load average (`/proc/loadavg`; NaN where there is none).

@@ -3,7 +3,7 @@
 
 use anyhow::Result;
 
-use super::median_time;
+use super::median_time_paired;
 use crate::backend::cpu::CpuBackend;
 use crate::backend::device;
 use crate::backend::gpu::GpuBackend;
@@ -30,6 +30,9 @@ pub const T: usize = 201;
 pub const H: usize = 256;
 pub const IN: usize = 3;
 
+/// (forward s, forward + BPTT s, dispatches per forward) of one unroll; with `torch`, PyTorch's
+/// LSTM sampled in between ours (`median_time_paired`) and its two medians.
+#[allow(clippy::type_complexity)]
 fn time_rnn<B2: Backend>(
     be: &B2,
     sync: &dyn Fn(),
@@ -37,7 +40,8 @@ fn time_rnn<B2: Backend>(
     cell: Cell,
     modules: usize,
     samples: usize,
-) -> (f64, f64, u64) {
+    mut torch: Option<&mut super::torch::Torch>,
+) -> Result<(f64, f64, u64, Option<(f64, f64)>)> {
     let mut pb = ParamsBuilder::new();
     let rnn = Rnn::declare(&mut pb, "", cell, 2, IN, H, modules, &mut HostRng::new(1));
     let ps = pb.build(be);
@@ -51,15 +55,23 @@ fn time_rnn<B2: Backend>(
     let c0 = count();
     let _ = rnn.forward(be, &ps, &x, T, B, &w, false, None);
     let dispatches = count() - c0;
-    let fwd = median_time(
+    let threads = rayon::current_num_threads();
+    if let Some(tc) = torch.as_deref_mut() {
+        tc.prepare_rnn(false, threads)?;
+    }
+    let (fwd, torch_fwd) = median_time_paired(
         || {
             let _ = rnn.forward(be, &ps, &x, T, B, &w, false, None);
         },
         sync,
         samples,
         0.5,
-    );
-    let train = median_time(
+        torch.as_deref_mut().map(|tc| || tc.sample()),
+    )?;
+    if let Some(tc) = torch.as_deref_mut() {
+        tc.prepare_rnn(true, threads)?;
+    }
+    let (train, torch_train) = median_time_paired(
         || {
             let _ = rnn.forward(be, &ps, &x, T, B, &w, true, None);
             rnn.backward(be, &ps, &x, T, B, &w, Some(&mask), &g, None);
@@ -67,8 +79,9 @@ fn time_rnn<B2: Backend>(
         sync,
         samples,
         0.5,
-    );
-    (fwd, train, dispatches)
+        torch.map(|tc| || tc.sample()),
+    )?;
+    Ok((fwd, train, dispatches, torch_fwd.zip(torch_train).map(|(f, t)| (f * 1e3, t * 1e3))))
 }
 
 pub struct Report {
@@ -81,8 +94,8 @@ pub struct Report {
 }
 
 /// Every cell at M = 1, 2, 5 on the CPU backend at each of `threads` and on every adapter; with
-/// `torch`, PyTorch's LSTM at each thread count right after (or before: the order alternates
-/// row by row) the CPU backend's LSTM M=1 row.
+/// `torch`, PyTorch's LSTM at each thread count, sampled in between the samples of the CPU
+/// backend's LSTM M=1 row.
 pub fn run(
     samples: usize,
     cells: &[Cell],
@@ -100,23 +113,13 @@ pub fn run(
         .filter(|a| a.get_info().backend != wgpu::Backend::Gl)
         .filter_map(|a| GpuBackend::new(a).map_err(|e| eprintln!("skipping adapter: {e}")).ok())
         .collect();
-    let mut flip = false;
     for &cell in cells {
         for &modules in modules_list {
             for &th in threads {
-                let with_torch = cell == Cell::Lstm && modules == 1 && torch.is_some();
-                let mut torch_ms = None;
-                if with_torch && flip {
-                    torch_ms = Some(torch.as_mut().unwrap().rnn(th, samples)?);
-                }
-                let (f, t, _) =
-                    super::torch::with_threads(th, || time_rnn(&cpu, &|| {}, &|| 0, cell, modules, samples))?;
-                if with_torch && !flip {
-                    torch_ms = Some(torch.as_mut().unwrap().rnn(th, samples)?);
-                }
-                if with_torch {
-                    flip = !flip;
-                }
+                // PyTorch's LSTM beside the one-module LSTM rows
+                let tc = if cell == Cell::Lstm && modules == 1 { torch.as_mut() } else { None };
+                let (f, t, _, torch_ms) =
+                    super::torch::with_threads(th, || time_rnn(&cpu, &|| {}, &|| 0, cell, modules, samples, tc))??;
                 rows.push(Row {
                     backend: format!("cpu ({})", <f32 as Scalar>::NAME),
                     cell,
@@ -129,7 +132,7 @@ pub fn run(
                 });
             }
             for g in &gpus {
-                let (f, t, d) = time_rnn(g, &|| g.sync(), &|| g.dispatch_count(), cell, modules, samples);
+                let (f, t, d, _) = time_rnn(g, &|| g.sync(), &|| g.dispatch_count(), cell, modules, samples, None)?;
                 rows.push(Row {
                     backend: format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend),
                     cell,
@@ -170,7 +173,7 @@ pub fn table(rep: &Report) -> String {
         rep.machine, rep.load.0, rep.load.1
     );
     match &rep.torch {
-        Some(d) => s += &format!("{d}; ratio = rocp-gpu ms / PyTorch ms (below 1: rocp-gpu is faster)\n"),
+        Some(d) => s += &format!("{d}, its samples interleaved with rocp-gpu's (ABBA); ratio = rocp-gpu ms / PyTorch ms (below 1: rocp-gpu is faster)\n"),
         None => s += "PyTorch not available here (--torch PYTHON): its column shows figures recorded on another machine\n(2-core Xeon 2.6 GHz, 2 MB L2 per core, issue 5), not measured here, so no ratio is computed\n",
     }
     let tcol = if rep.torch.is_some() { "PyTorch ms (f/t)" } else { "PyTorch ms, recorded elsewhere (f/t)" };

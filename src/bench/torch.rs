@@ -1,6 +1,7 @@
 //! PyTorch timed side by side: `tests/fixtures/bench_torch.py` (embedded in the binary) runs as
-//! a server in a Python that has torch, and the bench commands alternate its rows with theirs,
-//! so both are measured on the same machine under the same load.
+//! a server in a Python that has torch, and the bench commands interleave its samples with
+//! theirs one by one (`bench::median_time_paired`), so both are measured on the same machine
+//! under the same load, minute by minute.
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
@@ -102,18 +103,23 @@ impl Torch {
         v
     }
 
-    /// One 2x256 LSTM unroll (`bench rnn`'s shapes): forward and forward + backward ms.
-    pub fn rnn(&mut self, threads: usize, samples: usize) -> Result<(f64, f64)> {
-        let v = self.ask(json!({"bench": "rnn", "threads": threads, "samples": samples}))?;
-        Ok((v["forward_ms"].as_f64().unwrap_or(f64::NAN), v["train_ms"].as_f64().unwrap_or(f64::NAN)))
+    /// Prepares `bench rnn`'s 2x256 LSTM unroll at `threads`: its forward (`train` false) or
+    /// forward + backward, warmed up and calibrated; `sample` then times it.
+    pub fn prepare_rnn(&mut self, train: bool, threads: usize) -> Result<()> {
+        let pass = if train { "train" } else { "forward" };
+        self.ask(json!({"prepare": {"bench": "rnn", "pass": pass, "threads": threads}})).map(|_| ())
     }
 
-    /// ms per update of `algo` (`bench update`'s shapes).
-    pub fn update(&mut self, algo: &str, t: usize, size: &str, threads: usize, samples: usize) -> Result<f64> {
-        let v = self.ask(
-            json!({"bench": "update", "algo": algo, "t": t, "size": size, "threads": threads, "samples": samples}),
-        )?;
-        Ok(v["ms"].as_f64().unwrap_or(f64::NAN))
+    /// Prepares one update of `algo` (`bench update`'s shapes) at `threads`.
+    pub fn prepare_update(&mut self, algo: &str, t: usize, size: &str, threads: usize) -> Result<()> {
+        let req = json!({"prepare": {"bench": "update", "algo": algo, "t": t, "size": size, "threads": threads}});
+        self.ask(req).map(|_| ())
+    }
+
+    /// One sample of the prepared workload: seconds per call (per update for TD3's cycles).
+    pub fn sample(&mut self) -> Result<f64> {
+        let v = self.ask(json!({"sample": true}))?;
+        v["s"].as_f64().context("PyTorch benchmark: a sample without a time")
     }
 
     pub fn describe(&self) -> String {

@@ -6,7 +6,7 @@
 
 use anyhow::Result;
 
-use super::median_time;
+use super::median_time_paired;
 use crate::algo::{AgentConfig, Layout, Learners, Rule, ALGOS};
 use crate::backend::cpu::CpuBackend;
 use crate::backend::device;
@@ -176,10 +176,40 @@ fn time_update<B: Backend>(
     layout: Layout,
     samples: usize,
 ) -> Result<f64> {
+    Ok(time_update_paired(be, sync, algo, t, size, seeds, layout, samples, None)?.0)
+}
+
+/// `time_update`, with PyTorch's update of the same agent (`torch`, at the pool's thread
+/// count) sampled in between ours (`median_time_paired`): the two medians, ms per update.
+#[allow(clippy::too_many_arguments)]
+fn time_update_paired<B: Backend>(
+    be: &B,
+    sync: &dyn Fn(),
+    algo: &str,
+    t: usize,
+    size: Size,
+    seeds: usize,
+    layout: Layout,
+    samples: usize,
+    torch: Option<&mut super::torch::Torch>,
+) -> Result<(f64, Option<f64>)> {
     let (mut agent, bts, cycle) = setup(be, algo, t, size, seeds, layout)?;
-    let ms = median_time(|| cycle_updates(be, &mut agent, &bts, cycle), sync, samples, 1.0);
+    let torch = match torch {
+        Some(tc) => {
+            tc.prepare_update(algo, t, size.name(), rayon::current_num_threads())?;
+            Some(tc)
+        }
+        None => None,
+    };
+    let (s, theirs) = median_time_paired(
+        || cycle_updates(be, &mut agent, &bts, cycle),
+        sync,
+        samples,
+        1.0,
+        torch.map(|tc| || tc.sample()),
+    )?;
     check_finite(be, &agent)?;
-    Ok(ms * 1e3 / cycle as f64)
+    Ok((s * 1e3 / cycle as f64, theirs.map(|s| s * 1e3)))
 }
 
 /// What an update costs on wgpu besides arithmetic (one cycle after a warm-up cycle).
@@ -213,8 +243,8 @@ pub struct Report {
 
 /// `algos` (default: all) at T=200 (and RSAC at T=50) on the CPU backend at each of `threads`
 /// and, when `wgpu_kinds` allows, on wgpu adapters (`software` includes lavapipe, which is very
-/// slow at this size). With `torch`, PyTorch's update right after (or before: the order
-/// alternates row by row) each one-seed CPU row, at the same thread count.
+/// slow at this size). With `torch`, PyTorch's update of each one-seed CPU row's agent, at the
+/// same thread count, sampled in between the row's samples.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     samples: usize,
@@ -251,26 +281,12 @@ pub fn run(
     let mut rows = Vec::new();
     let cpu_be = CpuBackend::<f32>::new();
     let seeds = seeds.max(1);
-    let size_name = size.name();
-    let mut flip = false;
     for (algo, t) in cases {
         if cpu {
             for &th in threads {
-                let mut torch_ms = None;
-                if flip {
-                    if let Some(tc) = torch.as_mut() {
-                        torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
-                    }
-                }
-                let single = super::torch::with_threads(th, || {
-                    time_update(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples)
+                let (single, torch_ms) = super::torch::with_threads(th, || {
+                    time_update_paired(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples, torch.as_mut())
                 })??;
-                if !flip {
-                    if let Some(tc) = torch.as_mut() {
-                        torch_ms = Some(tc.update(&algo, t, size_name, th, samples)?);
-                    }
-                }
-                flip = !flip;
                 rows.push(Row {
                     algo: algo.clone(),
                     t,
@@ -406,7 +422,7 @@ pub fn table(rep: &Report, size: Size) -> String {
     }
     s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here.\n";
     match &rep.torch {
-        Some(d) => s += &format!("{d}, alternating with rocp-gpu row by row; rocp / torch below 1: rocp-gpu is faster.\n"),
+        Some(d) => s += &format!("{d}, its samples interleaved with rocp-gpu's (ABBA); rocp / torch below 1: rocp-gpu is faster.\n"),
         None => s += "PyTorch not available here (--torch PYTHON): its figures (2 threads) were recorded on another machine\n(2-core Xeon 2.6 GHz, 2 MB L2 per core, issue 5), not measured here, so no ratio is computed.\n",
     }
     s
