@@ -32,7 +32,7 @@ pub type CpuTensor<T> = View<CpuStorage<T>>;
 /// One host buffer and the stamp of its current contents.
 #[derive(Debug)]
 pub struct CpuBuffer<T> {
-    data: RwLock<Vec<T>>,
+    data: RwLock<Aligned<T>>,
     /// Taken from a process-wide counter at creation and at every write access, so equal
     /// stamps mean equal contents, even for a buffer allocated where a dropped one lived.
     /// Lets data derived from a tensor (the transposed recurrent weights) be cached.
@@ -44,8 +44,8 @@ fn next_stamp() -> u64 {
     STAMPS.fetch_add(1, Ordering::Relaxed)
 }
 
-impl<T> CpuBuffer<T> {
-    fn new(data: Vec<T>) -> Arc<Self> {
+impl<T: Scalar> CpuBuffer<T> {
+    fn new(data: Aligned<T>) -> Arc<Self> {
         Arc::new(CpuBuffer { data: RwLock::new(data), stamp: AtomicU64::new(next_stamp()) })
     }
 }
@@ -60,10 +60,10 @@ impl<T: Scalar> View<CpuStorage<T>> {
     fn range(&self) -> std::ops::Range<usize> {
         self.offset..self.offset + self.len()
     }
-    fn r(&self) -> RwLockReadGuard<'_, Vec<T>> {
+    fn r(&self) -> RwLockReadGuard<'_, Aligned<T>> {
         self.storage.data.try_read().expect("tensor is being written by the same op (aliasing)")
     }
-    fn w(&self) -> RwLockWriteGuard<'_, Vec<T>> {
+    fn w(&self) -> RwLockWriteGuard<'_, Aligned<T>> {
         let g = self.storage.data.try_write().expect("tensor is being read by the same op (aliasing)");
         // under the write lock, so a reader holding the read lock sees the stamp of what it reads
         self.storage.stamp.store(next_stamp(), Ordering::Relaxed);
@@ -115,12 +115,55 @@ const GEMM_COLS: usize = 64;
 /// `[T·B, G·H]` written and read back.
 const FOLDED_INPUT: usize = 16;
 
+/// A buffer whose first element is 64-byte aligned (one cache line): every tensor's storage,
+/// the packed recurrent weights, the steps' scratch. A `Vec`'s allocations start 16 bytes
+/// into a line (glibc's chunk header), so every 64-byte vector load of a weight panel or an
+/// activation row straddled two lines. 1 MiB-L2 Skylake, session 12: the step products over
+/// misaligned panels took 1.12x as long (microbenchmark); with every buffer 16 bytes off, the
+/// one-thread LSTM forward took 1.12x and the one-thread RSAC update 1.25x as long (runs
+/// alternating, medians of 8 and 6 pairs).
+#[derive(Debug, Default)]
+pub(super) struct Aligned<T> {
+    buf: Vec<T>,
+    start: usize,
+    len: usize,
+}
+
+impl<T: Scalar> Aligned<T> {
+    /// A copy of `v`.
+    fn from_slice(v: &[T]) -> Self {
+        let mut a = Self::zeros(v.len());
+        a.copy_from_slice(v);
+        a
+    }
+    pub(super) fn zeros(len: usize) -> Self {
+        let pad = 64 / std::mem::size_of::<T>();
+        let buf = vec![T::ZERO; len + pad];
+        // (align_offset may in theory decline: then unaligned, never wrong)
+        let start = buf.as_ptr().align_offset(64).min(pad);
+        Aligned { buf, start, len }
+    }
+}
+
+impl<T> std::ops::Deref for Aligned<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.buf[self.start..self.start + self.len]
+    }
+}
+
+impl<T> std::ops::DerefMut for Aligned<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
+        &mut self.buf[self.start..self.start + self.len]
+    }
+}
+
 /// The packed copy of the weights at `key` (storage, offset, length, layout, block) as they were
 /// at `stamp`.
 struct Packed<T> {
     key: (usize, usize, usize, Pack, usize),
     stamp: u64,
-    data: Arc<Vec<T>>,
+    data: Arc<Aligned<T>>,
 }
 
 /// Packed weights kept: a few networks' layers, in both layouts, for several seeds' agents;
@@ -151,7 +194,7 @@ impl<T: Scalar> CpuBackend<T> {
         cols: usize,
         pack: Pack,
         block: usize,
-    ) -> Arc<Vec<T>> {
+    ) -> Arc<Aligned<T>> {
         let wd = w.r();
         let key = (Arc::as_ptr(&w.storage) as usize, w.offset, w.len(), pack, block);
         let stamp = w.stamp();
@@ -170,7 +213,7 @@ impl<T: Scalar> CpuBackend<T> {
             }
         } // packed without the lock: seeds updating side by side pack their own weights at once
         let src = &wd[w.range()];
-        let mut data = old.unwrap_or_else(|| vec![T::ZERO; src.len()]);
+        let mut data = old.unwrap_or_else(|| Aligned::zeros(src.len()));
         assert_eq!(data.len(), modules * rows * cols, "packed: weights of {modules} modules of {rows}x{cols}");
         let h = cols;
         // block `blk` of module `md`, units j0.., is rows·n long (n = its width)
@@ -309,12 +352,12 @@ impl<T: Scalar> Backend for CpuBackend<T> {
 
     fn zeros(&self, shape: &[usize]) -> CpuTensor<T> {
         let n = shape.iter().product();
-        View::new(CpuBuffer::new(vec![T::ZERO; n]), shape)
+        View::new(CpuBuffer::new(Aligned::zeros(n)), shape)
     }
 
     fn from_host(&self, data: &[T], shape: &[usize]) -> CpuTensor<T> {
         assert_eq!(data.len(), shape.iter().product::<usize>(), "from_host: {} values for shape {shape:?}", data.len());
-        View::new(CpuBuffer::new(data.to_vec()), shape)
+        View::new(CpuBuffer::new(Aligned::from_slice(data)), shape)
     }
 
     fn write(&self, t: &CpuTensor<T>, data: &[T]) {

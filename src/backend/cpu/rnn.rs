@@ -362,7 +362,7 @@ pub(super) fn forward<T: Scalar>(
     run_steps(
         &plan,
         steps,
-        || vec![T::ZERO; width],
+        || super::Aligned::zeros(width),
         |t, i, scratch| {
             let (md, units) = plan.task(i);
             forward_task(&ctx, t, md, units, scratch)
@@ -648,7 +648,7 @@ pub(super) fn backward<T: Scalar>(
     run_steps(
         &plan,
         steps.rev(),
-        || vec![T::ZERO; s.batch * plan.block],
+        || super::Aligned::zeros(s.batch * plan.block),
         |t, i, scratch| {
             let (md, units) = plan.task(i);
             backward_task(&ctx, t, md, units, scratch)
