@@ -64,3 +64,29 @@ pub fn load_average() -> f64 {
         .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
         .unwrap_or(f64::NAN)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::cell::RefCell;
+
+    #[test]
+    fn paired_samples_alternate_abba() {
+        // our calls are 'f', theirs 'o': warm-up and calibration first, then ABBA
+        let log = RefCell::new(String::new());
+        let mut theirs = [4.0, 1.0, 3.0, 2.0, 5.0].into_iter();
+        let (_, median) = super::median_time_paired(
+            || log.borrow_mut().push('f'),
+            || {},
+            5,
+            0.0,
+            Some(|| {
+                log.borrow_mut().push('o');
+                Ok(theirs.next().unwrap())
+            }),
+        )
+        .unwrap();
+        // ff | fo of fo of fo
+        assert_eq!(log.into_inner(), "fffooffooffo");
+        assert_eq!(median, Some(3.0));
+    }
+}
