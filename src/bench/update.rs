@@ -164,7 +164,9 @@ fn check_finite<B: Backend>(be: &B, agent: &Learners<B>) -> Result<()> {
 }
 
 /// Median ms per update (of all seeds together). Each timed call runs one full cycle of
-/// updates, so the median is the average update, not the shorter critic-only one.
+/// updates, so the median is the average update, not the shorter critic-only one. With
+/// `torch`, PyTorch's update of the same agent (at the pool's thread count) is sampled in
+/// between ours (`median_time_paired`), and its median comes back too.
 #[allow(clippy::too_many_arguments)]
 fn time_update<B: Backend>(
     be: &B,
@@ -175,32 +177,12 @@ fn time_update<B: Backend>(
     seeds: usize,
     layout: Layout,
     samples: usize,
-) -> Result<f64> {
-    Ok(time_update_paired(be, sync, algo, t, size, seeds, layout, samples, None)?.0)
-}
-
-/// `time_update`, with PyTorch's update of the same agent (`torch`, at the pool's thread
-/// count) sampled in between ours (`median_time_paired`): the two medians, ms per update.
-#[allow(clippy::too_many_arguments)]
-fn time_update_paired<B: Backend>(
-    be: &B,
-    sync: &dyn Fn(),
-    algo: &str,
-    t: usize,
-    size: Size,
-    seeds: usize,
-    layout: Layout,
-    samples: usize,
-    torch: Option<&mut super::torch::Torch>,
+    mut torch: Option<&mut super::torch::Torch>,
 ) -> Result<(f64, Option<f64>)> {
     let (mut agent, bts, cycle) = setup(be, algo, t, size, seeds, layout)?;
-    let torch = match torch {
-        Some(tc) => {
-            tc.prepare_update(algo, t, size.name(), rayon::current_num_threads())?;
-            Some(tc)
-        }
-        None => None,
-    };
+    if let Some(tc) = torch.as_deref_mut() {
+        tc.prepare_update(algo, t, size.name(), rayon::current_num_threads())?;
+    }
     let (s, theirs) = median_time_paired(
         || cycle_updates(be, &mut agent, &bts, cycle),
         sync,
@@ -285,7 +267,7 @@ pub fn run(
         if cpu {
             for &th in threads {
                 let (single, torch_ms) = super::torch::with_threads(th, || {
-                    time_update_paired(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples, torch.as_mut())
+                    time_update(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples, torch.as_mut())
                 })??;
                 rows.push(Row {
                     algo: algo.clone(),
@@ -301,7 +283,7 @@ pub fn run(
                 // both seed layouts (`train` picks per-seed on the CPU)
                 for layout in if seeds > 1 { vec![Layout::Batched, Layout::PerSeed] } else { vec![] } {
                     let ms = super::torch::with_threads(th, || {
-                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, layout, samples)
+                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, layout, samples, None).map(|(ms, _)| ms)
                     })??;
                     let how = if layout == Layout::Batched { "batched" } else { "per seed" };
                     rows.push(Row {
@@ -322,7 +304,7 @@ pub fn run(
             let name = format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend);
             let mut single = None;
             for n in if seeds > 1 { vec![1, seeds] } else { vec![1] } {
-                let ms = time_update(g, &|| g.sync(), &algo, t, size, n, Layout::Batched, samples)?;
+                let ms = time_update(g, &|| g.sync(), &algo, t, size, n, Layout::Batched, samples, None)?.0;
                 let counts = count_update(g, &algo, t, size, n)?;
                 rows.push(Row {
                     algo: algo.clone(),

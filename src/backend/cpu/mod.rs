@@ -120,7 +120,7 @@ const FOLDED_INPUT: usize = 16;
 /// into a line (glibc's chunk header), so every 64-byte vector load of a weight panel or an
 /// activation row straddled two lines. 1 MiB-L2 Skylake, session 12: the step products over
 /// misaligned panels took 1.12x as long (microbenchmark); with every buffer 16 bytes off, the
-/// one-thread LSTM forward took 1.12x and the one-thread RSAC update 1.25x as long (runs
+/// one-thread LSTM forward took 1.12x and the one-thread RSAC update 1.27x as long (runs
 /// alternating, medians of 8 and 6 pairs).
 #[derive(Debug, Default)]
 pub(super) struct Aligned<T> {
