@@ -37,6 +37,13 @@ impl<T> Shared<T> {
         assert!(start + len <= self.1);
         std::slice::from_raw_parts(self.0.add(start), len)
     }
+    /// Rows `row` apart from `start` on, for `simd` to write (f32: the caller checks `T`).
+    #[cfg(target_arch = "x86_64")]
+    fn rows(&self, start: usize, row: usize) -> simd::Rows {
+        assert!(start <= self.1);
+        // SAFETY: in bounds (checked); `simd` checks the rows it writes against `len`
+        simd::Rows { ptr: unsafe { self.0.add(start) }.cast(), len: self.1 - start, row }
+    }
     /// SAFETY: nobody else reads or writes `start..start + len` while the slice lives.
     #[allow(clippy::mut_from_ref)]
     unsafe fn get_mut(&self, start: usize, len: usize) -> &mut [T] {
@@ -430,6 +437,45 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
             };
         }
     }
+    // LSTM in f32 on AVX-512: the gates of every row in one call, the first layer's narrow
+    // input projected there too (one call per row and a separate projection cost 1.17x the
+    // forward on a 1 MiB-L2 Zen 5; session 13)
+    #[cfg(target_arch = "x86_64")]
+    if matches!(s.cell, Cell::Lstm) && simd::is_f32::<T>() && simd::available() {
+        let f = simd::f32s::<T>;
+        let input = match &ctx.input {
+            None => simd::TaskInput::Projected { xp: &f(ctx.xp)[(md * tt + t) * b * gh + j0..], row: gh, gate: h },
+            Some(inp) => simd::TaskInput::Folded {
+                x: &f(inp.x)[md * inp.module_stride + t * b * inp.width..],
+                width: inp.width,
+                w: &f(inp.wt)[md * inp.width * gh + j0..],
+                w_in: gh,
+                gate: h,
+                b_ih: inp.b_ih.map(|bi| &f(bi)[md * gh + j0..]),
+            },
+        };
+        let cs = ctx.cs.unwrap();
+        // SAFETY: the CPU has AVX-512F; step t is only read, and units `units` of step t+1
+        // (and of the cache's step t) are this task's alone
+        unsafe {
+            let c_prev = cs.get(state(md, t) + j0, (b - 1) * h + n);
+            simd::lstm_task(
+                b,
+                n,
+                f(a),
+                wd * n,
+                &input,
+                &f(ctx.bias)[md * gh + j0..],
+                h,
+                f(c_prev),
+                h,
+                cs.rows(state(md, t + 1) + j0, h),
+                ctx.hs.rows(state(md, t + 1) + j0, h),
+                ctx.cache.map(|c| c.rows((md * tt + t) * b * cw * h + j0, cw * h)),
+            )
+        };
+        return;
+    }
     let bias = |k: usize| &ctx.bias[md * gh + k * h + j0..][..n];
     for r in 0..b {
         // this row's projections (start, gate stride): from xp, or made here from the input
@@ -513,13 +559,6 @@ fn lstm_units<T: Scalar, const FMA: bool>(
     c: &mut [T],
     h: &mut [T],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if simd::is_f32::<T>() && simd::available() {
-        let (r, w) = (simd::f32s::<T>, simd::f32s_mut::<T>);
-        // SAFETY: the CPU has AVX-512F; the slices' lengths are checked inside
-        unsafe { simd::lstm_units(w(ai), w(af), w(ag), w(ao), x.map(r), bias.map(r), r(c_prev), w(c), w(h)) };
-        return;
-    }
     let n = h.len();
     let (ai, af, ag, ao, c_prev, c) =
         (&mut ai[..n], &mut af[..n], &mut ag[..n], &mut ao[..n], &c_prev[..n], &mut c[..n]);
@@ -554,7 +593,7 @@ fn gru_units<T: Scalar, const FMA: bool>(
     #[cfg(target_arch = "x86_64")]
     if simd::is_f32::<T>() && simd::available() {
         let (r, w) = (simd::f32s::<T>, simd::f32s_mut::<T>);
-        // SAFETY: as in `lstm_units`
+        // SAFETY: the CPU has AVX-512F; the slices' lengths are checked inside
         unsafe { simd::gru_units(w(ar), w(az), w(an), w(a_rec), x.map(r), bias.map(r), r(h_prev), w(h)) };
         return;
     }
@@ -577,7 +616,7 @@ fn vrnn_units<T: Scalar, const FMA: bool>(a: &[T], x: &[T], bias: &[T], h: &mut 
     #[cfg(target_arch = "x86_64")]
     if simd::is_f32::<T>() && simd::available() {
         let r = simd::f32s::<T>;
-        // SAFETY: as in `lstm_units`
+        // SAFETY: as in `gru_units`
         unsafe { simd::vrnn_units(r(a), r(x), r(bias), simd::f32s_mut(h)) };
         return;
     }
@@ -928,6 +967,133 @@ mod tests {
             let mut h32 = vec![POISON; n + PAD];
             vrnn_units::<f32, true>(&q[0][..n], &q[4][..n], &q[8][..n], &mut h32[..n]);
             check(&format!("vrnn h, n = {n}"), &h32, &h64);
+        }
+    }
+
+    /// `simd::lstm_task` (every row of a task in one call) against the f64 portable loops:
+    /// three rows of a task's `n` units inside wider rows (units `J0..J0 + n` of `H`), the
+    /// input projected or folded (with and without `b_ih`), with and without the cache. Every
+    /// output element outside the task's units is poisoned and must stay so.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn lstm_task_matches_f64() {
+        if !simd::available() {
+            eprintln!("no AVX-512F on this CPU: lstm_task is not used here");
+            return;
+        }
+        const J0: usize = 5;
+        let rows = 3;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        let back = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+        for n in [1, 7, 16, 17, 33, 64, 77] {
+            let h = J0 + n + 3;
+            let a_row = 4 * n + 3;
+            let a = f32s(&inputs(&mut rng, rows * a_row));
+            let xp = f32s(&inputs(&mut rng, rows * 4 * h));
+            let bias = f32s(&inputs(&mut rng, 4 * h));
+            let c_prev = f32s(&inputs(&mut rng, rows * h));
+            let width = 3;
+            let x: Vec<f32> = (0..rows * width).map(|_| rng.random_range(-1.5f32..1.5)).collect();
+            let w: Vec<f32> = (0..width * 4 * h).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let b_ih = f32s(&inputs(&mut rng, 4 * h));
+            for (folded, with_b_ih, with_cache) in
+                [(false, false, false), (false, false, true), (true, false, false), (true, true, true)]
+            {
+                let input = if folded {
+                    simd::TaskInput::Folded {
+                        x: &x,
+                        width,
+                        w: &w[J0..],
+                        w_in: 4 * h,
+                        gate: h,
+                        b_ih: with_b_ih.then(|| &b_ih[J0..]),
+                    }
+                } else {
+                    simd::TaskInput::Projected { xp: &xp[J0..], row: 4 * h, gate: h }
+                };
+                let (mut c, mut hh, mut cache) =
+                    (vec![POISON; rows * h], vec![POISON; rows * h], vec![POISON; rows * 4 * h]);
+                let view = |v: &mut Vec<f32>, row| simd::Rows { ptr: v[J0..].as_mut_ptr(), len: v.len() - J0, row };
+                let (cv, hv, kv) = (view(&mut c, h), view(&mut hh, h), view(&mut cache, 4 * h));
+                // SAFETY: AVX-512F is there; the views cover these buffers alone
+                unsafe {
+                    simd::lstm_task(
+                        rows,
+                        n,
+                        &a,
+                        a_row,
+                        &input,
+                        &bias[J0..],
+                        h,
+                        &c_prev[J0..],
+                        h,
+                        cv,
+                        hv,
+                        with_cache.then_some(kv),
+                    )
+                };
+                let what = format!("n = {n}, folded {folded}, b_ih {with_b_ih}, cache {with_cache}");
+                for r in 0..rows {
+                    let units = |v: &[f32], start: usize| back(&v[start + J0..start + J0 + n]);
+                    // the reference: the projection in f64, then the portable loop
+                    let xs: Vec<Vec<f64>> = (0..4)
+                        .map(|k| {
+                            if folded {
+                                (0..n)
+                                    .map(|j| {
+                                        let b0 = if with_b_ih { b_ih[k * h + J0 + j] as f64 } else { 0.0 };
+                                        b0 + (0..width)
+                                            .map(|i| x[r * width + i] as f64 * w[i * 4 * h + k * h + J0 + j] as f64)
+                                            .sum::<f64>()
+                                    })
+                                    .collect()
+                            } else {
+                                units(&xp, r * 4 * h + k * h)
+                            }
+                        })
+                        .collect();
+                    let bs: Vec<Vec<f64>> = (0..4).map(|k| units(&bias, k * h)).collect();
+                    let mut gates: Vec<Vec<f64>> =
+                        (0..4).map(|k| back(&a[r * a_row + k * n..r * a_row + (k + 1) * n])).collect();
+                    let (mut c64, mut h64) = (vec![0.0; n], vec![0.0; n]);
+                    let [g0, g1, g2, g3] = &mut gates[..] else { unreachable!() };
+                    lstm_units::<f64, false>(
+                        g0,
+                        g1,
+                        g2,
+                        g3,
+                        [&xs[0][..], &xs[1], &xs[2], &xs[3]],
+                        [&bs[0][..], &bs[1], &bs[2], &bs[3]],
+                        &units(&c_prev, r * h),
+                        &mut c64,
+                        &mut h64,
+                    );
+                    let close = |name: &str, got: &[f32], want: &[f64]| {
+                        for (j, (g, w)) in got.iter().zip(want).enumerate() {
+                            let err = (*g as f64 - w).abs() / w.abs().max(1.0);
+                            assert!(err <= 1e-6, "{what}: {name}[row {r}, unit {j}] = {g}, want {w} ({err:.1e})");
+                        }
+                    };
+                    close("c", &c[r * h + J0..][..n], &c64);
+                    close("h", &hh[r * h + J0..][..n], &h64);
+                    if with_cache {
+                        for (k, gk) in gates.iter().enumerate() {
+                            close(&format!("cache gate {k}"), &cache[r * 4 * h + k * h + J0..][..n], gk);
+                        }
+                    }
+                }
+                // nothing outside the task's units (nor the cache when there is none)
+                let outside = |v: &[f32], row: usize, gates: usize, used: bool| {
+                    v.iter().enumerate().all(|(e, &g)| {
+                        let (r, k, u) = (e / row, e % row / h, e % h);
+                        let ours = used && r < rows && k < gates && (J0..J0 + n).contains(&u);
+                        ours || g.to_bits() == POISON.to_bits()
+                    })
+                };
+                assert!(outside(&c, h, 1, true) && outside(&hh, h, 1, true), "{what}: c or h written outside");
+                assert!(outside(&cache, 4 * h, 4, with_cache), "{what}: cache written outside");
+            }
         }
     }
 }

@@ -154,47 +154,10 @@ mod x86 {
         unsafe { _mm512_add_ps(_mm512_add_ps(load(x, j, m), load(bias, j, m)), load(a, j, m)) }
     }
 
-    /// `rnn::lstm_units` for f32: the same arguments, results and slice lengths.
+    /// `rnn::gru_units` for f32: the same arguments, results and slice lengths.
     ///
     /// # Safety
     /// The CPU has AVX-512F (`available()`); every slice holds at least `h.len()` elements.
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn lstm_units(
-        ai: &mut [f32],
-        af: &mut [f32],
-        ag: &mut [f32],
-        ao: &mut [f32],
-        x: [&[f32]; 4],
-        bias: [&[f32]; 4],
-        c_prev: &[f32],
-        c: &mut [f32],
-        h: &mut [f32],
-    ) {
-        let n = h.len();
-        for s in [&*ai, &*af, &*ag, &*ao, x[0], x[1], x[2], x[3], bias[0], bias[1], bias[2], bias[3], c_prev, &*c] {
-            assert!(s.len() >= n);
-        }
-        for j in (0..n).step_by(16) {
-            let m = lanes(j, n);
-            let i = sigmoid(pre(x[0], bias[0], ai, j, m));
-            let f = sigmoid(pre(x[1], bias[1], af, j, m));
-            let g = tanh(pre(x[2], bias[2], ag, j, m));
-            let o = sigmoid(pre(x[3], bias[3], ao, j, m));
-            let cj = _mm512_add_ps(_mm512_mul_ps(f, load(c_prev, j, m)), _mm512_mul_ps(i, g));
-            store(c, j, m, cj);
-            store(h, j, m, _mm512_mul_ps(o, tanh(cj)));
-            store(ai, j, m, i);
-            store(af, j, m, f);
-            store(ag, j, m, g);
-            store(ao, j, m, o);
-        }
-    }
-
-    /// `rnn::gru_units` for f32.
-    ///
-    /// # Safety
-    /// As `lstm_units`.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn gru_units(
@@ -230,7 +193,7 @@ mod x86 {
     /// `rnn::vrnn_units` for f32.
     ///
     /// # Safety
-    /// As `lstm_units`.
+    /// As `gru_units`.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn vrnn_units(a: &[f32], x: &[f32], bias: &[f32], h: &mut [f32]) {
         let n = h.len();
@@ -238,6 +201,113 @@ mod x86 {
         for j in (0..n).step_by(16) {
             let m = lanes(j, n);
             store(h, j, m, tanh(pre(x, bias, a, j, m)));
+        }
+    }
+
+    /// Where `lstm_task` finds a row's input projections (gate k, unit j of batch row r).
+    pub enum TaskInput<'a> {
+        /// `xp[r·row + k·gate + j]`
+        Projected { xp: &'a [f32], row: usize, gate: usize },
+        /// Made here from a narrow input (`rnn::project_row`, in its order of operations):
+        /// `b_ih[k·gate + j] + Σ_i x[r·width + i]·w[i·w_in + k·gate + j]` (no `b_ih`: from 0).
+        Folded { x: &'a [f32], width: usize, w: &'a [f32], w_in: usize, gate: usize, b_ih: Option<&'a [f32]> },
+    }
+
+    /// Output rows that several tasks write, each its own units: `ptr[r·row + j]` for j < n
+    /// belongs to this task (a strided view of a buffer of `len` values).
+    #[derive(Clone, Copy)]
+    pub struct Rows {
+        pub ptr: *mut f32,
+        pub len: usize,
+        pub row: usize,
+    }
+
+    /// A task's LSTM gates, all its batch rows in one call (`rnn::forward_task`): row r's
+    /// products `a[r·a_row + k·n + j]` (gate k, unit j), input projections (`input`), biases
+    /// `bias[k·gate + j]`, `c_prev[r·state_row + j]` → `c`, `h` (same strides); the
+    /// activations i, f, g, o into `cache` (`cache.row` per batch row, `gate` per gate) when
+    /// there is one, else nowhere. The arithmetic of `rnn::project_row` and `rnn::lstm_units`
+    /// in their order, with this module's `sigmoid` and `tanh`. One call per task, not per
+    /// row: the ~20 constants are set up once, the slices checked once, the projection of a
+    /// folded input never stored.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F. `c`, `h` and `cache` are valid for writes of this task's units
+    /// (see `Rows`) and nobody else touches those while this runs; their lengths are checked.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn lstm_task(
+        rows: usize,
+        n: usize,
+        a: &[f32],
+        a_row: usize,
+        input: &TaskInput<'_>,
+        bias: &[f32],
+        gate: usize,
+        c_prev: &[f32],
+        state_row: usize,
+        c: Rows,
+        h: Rows,
+        cache: Option<Rows>,
+    ) {
+        if rows == 0 || n == 0 {
+            return;
+        }
+        let last_row = |row: usize| (rows - 1) * row;
+        assert!(a.len() >= last_row(a_row) + 4 * n && bias.len() >= 3 * gate + n);
+        assert!(c_prev.len() >= last_row(state_row) + n);
+        for o in [c, h] {
+            assert!(o.row == state_row && o.len >= last_row(o.row) + n);
+        }
+        if let Some(o) = cache {
+            assert!(o.len >= last_row(o.row) + 3 * gate + n);
+        }
+        match *input {
+            TaskInput::Projected { xp, row, gate: xg } => assert!(xp.len() >= last_row(row) + 3 * xg + n),
+            TaskInput::Folded { x, width, w, w_in, gate: wg, b_ih } => {
+                assert!(x.len() >= rows * width && (width == 0 || w.len() >= (width - 1) * w_in + 3 * wg + n));
+                assert!(b_ih.is_none_or(|b| b.len() >= 3 * wg + n));
+            }
+        }
+        for r in 0..rows {
+            for j in (0..n).step_by(16) {
+                let m = lanes(j, n);
+                // this row's projection of gate k, lanes j..
+                let x = |k: usize| unsafe {
+                    match *input {
+                        TaskInput::Projected { xp, row, gate: xg } => load(xp, r * row + k * xg + j, m),
+                        TaskInput::Folded { x, width, w, w_in, gate: wg, b_ih } => {
+                            let mut v = match b_ih {
+                                Some(b) => load(b, k * wg + j, m),
+                                None => _mm512_setzero_ps(),
+                            };
+                            for i in 0..width {
+                                let wv = load(w, i * w_in + k * wg + j, m);
+                                v = _mm512_add_ps(v, _mm512_mul_ps(splat(*x.get_unchecked(r * width + i)), wv));
+                            }
+                            v
+                        }
+                    }
+                };
+                // `pre`: x + bias + a, in that order
+                let z = |k: usize| unsafe {
+                    _mm512_add_ps(_mm512_add_ps(x(k), load(bias, k * gate + j, m)), load(a, r * a_row + k * n + j, m))
+                };
+                let i = sigmoid(z(0));
+                let f = sigmoid(z(1));
+                let g = tanh(z(2));
+                let o = sigmoid(z(3));
+                let cj = _mm512_add_ps(_mm512_mul_ps(f, load(c_prev, r * state_row + j, m)), _mm512_mul_ps(i, g));
+                unsafe {
+                    _mm512_mask_storeu_ps(c.ptr.add(r * c.row + j), m, cj);
+                    _mm512_mask_storeu_ps(h.ptr.add(r * h.row + j), m, _mm512_mul_ps(o, tanh(cj)));
+                    if let Some(cc) = cache {
+                        for (k, v) in [i, f, g, o].into_iter().enumerate() {
+                            _mm512_mask_storeu_ps(cc.ptr.add(r * cc.row + k * gate + j), m, v);
+                        }
+                    }
+                }
+            }
         }
     }
 
