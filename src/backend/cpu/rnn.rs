@@ -437,11 +437,11 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
             };
         }
     }
-    // LSTM in f32 on AVX-512: the gates of every row in one call, the first layer's narrow
-    // input projected there too (one call per row and a separate projection cost 1.17x the
-    // forward on a 1 MiB-L2 Zen 5; session 13)
+    // f32 on AVX-512: the gates of every row in one call, a narrow first-layer input projected
+    // there too (one call per row and a separate projection: the one-thread LSTM forward 1.17x
+    // as long on a 1 MiB-L2 Zen 5; session 13)
     #[cfg(target_arch = "x86_64")]
-    if matches!(s.cell, Cell::Lstm) && simd::is_f32::<T>() && simd::available() {
+    if simd::is_f32::<T>() && simd::available() {
         let f = simd::f32s::<T>;
         let input = match &ctx.input {
             None => simd::TaskInput::Projected { xp: &f(ctx.xp)[(md * tt + t) * b * gh + j0..], row: gh, gate: h },
@@ -454,12 +454,20 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                 b_ih: inp.b_ih.map(|bi| &f(bi)[md * gh + j0..]),
             },
         };
-        let cs = ctx.cs.unwrap();
+        let rows = (b - 1) * h + n;
         // SAFETY: the CPU has AVX-512F; step t is only read, and units `units` of step t+1
         // (and of the cache's step t) are this task's alone
         unsafe {
-            let c_prev = cs.get(state(md, t) + j0, (b - 1) * h + n);
-            simd::lstm_task(
+            let (prev, c) = match s.cell {
+                Cell::Lstm => {
+                    let cs = ctx.cs.as_ref().unwrap();
+                    (cs.get(state(md, t) + j0, rows), Some(cs.rows(state(md, t + 1) + j0, h)))
+                }
+                Cell::Gru => (ctx.hs.get(state(md, t) + j0, rows), None),
+                Cell::Vrnn => (&[][..], None),
+            };
+            simd::gates_task(
+                s.cell,
                 b,
                 n,
                 f(a),
@@ -467,11 +475,11 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                 &input,
                 &f(ctx.bias)[md * gh + j0..],
                 h,
-                f(c_prev),
+                f(prev),
                 h,
-                cs.rows(state(md, t + 1) + j0, h),
+                c,
                 ctx.hs.rows(state(md, t + 1) + j0, h),
-                ctx.cache.map(|c| c.rows((md * tt + t) * b * cw * h + j0, cw * h)),
+                ctx.cache.filter(|_| cw > 0).map(|c| c.rows((md * tt + t) * b * cw * h + j0, cw * h)),
             )
         };
         return;
@@ -590,13 +598,6 @@ fn gru_units<T: Scalar, const FMA: bool>(
     h_prev: &[T],
     h: &mut [T],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if simd::is_f32::<T>() && simd::available() {
-        let (r, w) = (simd::f32s::<T>, simd::f32s_mut::<T>);
-        // SAFETY: the CPU has AVX-512F; the slices' lengths are checked inside
-        unsafe { simd::gru_units(w(ar), w(az), w(an), w(a_rec), x.map(r), bias.map(r), r(h_prev), w(h)) };
-        return;
-    }
     let n = h.len();
     let (ar, az, an, a_rec, h_prev) = (&mut ar[..n], &mut az[..n], &mut an[..n], &mut a_rec[..n], &h_prev[..n]);
     let [xr, xz, xn] = x.map(|v| &v[..n]);
@@ -613,13 +614,6 @@ fn gru_units<T: Scalar, const FMA: bool>(
 
 #[inline(always)]
 fn vrnn_units<T: Scalar, const FMA: bool>(a: &[T], x: &[T], bias: &[T], h: &mut [T]) {
-    #[cfg(target_arch = "x86_64")]
-    if simd::is_f32::<T>() && simd::available() {
-        let r = simd::f32s::<T>;
-        // SAFETY: as in `gru_units`
-        unsafe { simd::vrnn_units(r(a), r(x), r(bias), simd::f32s_mut(h)) };
-        return;
-    }
     let n = h.len();
     let (a, x, bias) = (&a[..n], &x[..n], &bias[..n]);
     for j in 0..n {
@@ -896,12 +890,11 @@ mod tests {
         assert!(got[n..].iter().all(|&g| g == POISON), "{what}: written past its {n} units");
     }
 
-    /// The f32 gate loops (on a CPU with AVX-512: the hand-vectorised kernels) against the
-    /// f64 portable loops on the same inputs, row lengths around the 16 lanes included.
+    /// The portable gate loops in f32 (what CPUs without AVX-512 run) against f64 on the same
+    /// inputs, row lengths around the 16 lanes included.
     #[test]
     fn f32_gate_loops_match_f64() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-        eprintln!("AVX-512 gate kernels: {}", if simd::available() { "in use" } else { "not on this CPU" });
         for n in [1, 7, 15, 16, 17, 33, 64, 77] {
             let p: Vec<Vec<f64>> = (0..13).map(|_| inputs(&mut rng, n)).collect();
             let q: Vec<Vec<f32>> = p.iter().map(|v| padded(v)).collect();
@@ -970,15 +963,15 @@ mod tests {
         }
     }
 
-    /// `simd::lstm_task` (every row of a task in one call) against the f64 portable loops:
-    /// three rows of a task's `n` units inside wider rows (units `J0..J0 + n` of `H`), the
-    /// input projected or folded (with and without `b_ih`), with and without the cache. Every
-    /// output element outside the task's units is poisoned and must stay so.
+    /// `simd::gates_task` (every row of a task in one call) against the f64 portable loops,
+    /// for each cell: three rows of a task's `n` units inside wider rows (units `J0..J0 + n`
+    /// of `H`), the input projected or folded (with and without `b_ih`), with and without the
+    /// cache. Every output element outside the task's units is poisoned and must stay so.
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn lstm_task_matches_f64() {
+    fn gates_task_matches_f64() {
         if !simd::available() {
-            eprintln!("no AVX-512F on this CPU: lstm_task is not used here");
+            eprintln!("no AVX-512F on this CPU: gates_task is not used here");
             return;
         }
         const J0: usize = 5;
@@ -986,113 +979,137 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(11);
         let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
         let back = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
-        for n in [1, 7, 16, 17, 33, 64, 77] {
-            let h = J0 + n + 3;
-            let a_row = 4 * n + 3;
-            let a = f32s(&inputs(&mut rng, rows * a_row));
-            let xp = f32s(&inputs(&mut rng, rows * 4 * h));
-            let bias = f32s(&inputs(&mut rng, 4 * h));
-            let c_prev = f32s(&inputs(&mut rng, rows * h));
-            let width = 3;
-            let x: Vec<f32> = (0..rows * width).map(|_| rng.random_range(-1.5f32..1.5)).collect();
-            let w: Vec<f32> = (0..width * 4 * h).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-            let b_ih = f32s(&inputs(&mut rng, 4 * h));
-            for (folded, with_b_ih, with_cache) in
-                [(false, false, false), (false, false, true), (true, false, false), (true, true, true)]
-            {
-                let input = if folded {
-                    simd::TaskInput::Folded {
-                        x: &x,
-                        width,
-                        w: &w[J0..],
-                        w_in: 4 * h,
-                        gate: h,
-                        b_ih: with_b_ih.then(|| &b_ih[J0..]),
-                    }
-                } else {
-                    simd::TaskInput::Projected { xp: &xp[J0..], row: 4 * h, gate: h }
-                };
-                let (mut c, mut hh, mut cache) =
-                    (vec![POISON; rows * h], vec![POISON; rows * h], vec![POISON; rows * 4 * h]);
-                let view = |v: &mut Vec<f32>, row| simd::Rows { ptr: v[J0..].as_mut_ptr(), len: v.len() - J0, row };
-                let (cv, hv, kv) = (view(&mut c, h), view(&mut hh, h), view(&mut cache, 4 * h));
-                // SAFETY: AVX-512F is there; the views cover these buffers alone
-                unsafe {
-                    simd::lstm_task(
-                        rows,
-                        n,
-                        &a,
-                        a_row,
-                        &input,
-                        &bias[J0..],
-                        h,
-                        &c_prev[J0..],
-                        h,
-                        cv,
-                        hv,
-                        with_cache.then_some(kv),
-                    )
-                };
-                let what = format!("n = {n}, folded {folded}, b_ih {with_b_ih}, cache {with_cache}");
-                for r in 0..rows {
-                    let units = |v: &[f32], start: usize| back(&v[start + J0..start + J0 + n]);
-                    // the reference: the projection in f64, then the portable loop
-                    let xs: Vec<Vec<f64>> = (0..4)
-                        .map(|k| {
-                            if folded {
+        for cell in [Cell::Lstm, Cell::Gru, Cell::Vrnn] {
+            let (g, cw) = (cell.gates(), cell.cache_width());
+            for n in [1, 7, 16, 17, 33, 64, 77] {
+                let h = J0 + n + 3;
+                let a_row = g * n + 3;
+                let a = f32s(&inputs(&mut rng, rows * a_row));
+                let xp = f32s(&inputs(&mut rng, rows * g * h));
+                let bias = f32s(&inputs(&mut rng, g * h));
+                let prev: Vec<f32> = (0..rows * h).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                let width = 3;
+                let x: Vec<f32> = (0..rows * width).map(|_| rng.random_range(-1.5f32..1.5)).collect();
+                let w: Vec<f32> = (0..width * g * h).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                let b_ih = f32s(&inputs(&mut rng, g * h));
+                for (folded, with_b_ih, with_cache) in
+                    [(false, false, false), (false, false, true), (true, false, false), (true, true, true)]
+                {
+                    let with_cache = with_cache && cw > 0;
+                    let input = if folded {
+                        simd::TaskInput::Folded {
+                            x: &x,
+                            width,
+                            w: &w[J0..],
+                            w_in: g * h,
+                            gate: h,
+                            b_ih: with_b_ih.then(|| &b_ih[J0..]),
+                        }
+                    } else {
+                        simd::TaskInput::Projected { xp: &xp[J0..], row: g * h, gate: h }
+                    };
+                    let (mut c, mut hh, mut cache) =
+                        (vec![POISON; rows * h], vec![POISON; rows * h], vec![POISON; rows * cw.max(1) * h]);
+                    let view = |v: &mut Vec<f32>, row| simd::Rows { ptr: v[J0..].as_mut_ptr(), len: v.len() - J0, row };
+                    let (cv, hv, kv) = (view(&mut c, h), view(&mut hh, h), view(&mut cache, cw * h));
+                    let is_lstm = matches!(cell, Cell::Lstm);
+                    // SAFETY: AVX-512F is there; the views cover these buffers alone
+                    unsafe {
+                        simd::gates_task(
+                            cell,
+                            rows,
+                            n,
+                            &a,
+                            a_row,
+                            &input,
+                            &bias[J0..],
+                            h,
+                            &prev[J0..],
+                            h,
+                            is_lstm.then_some(cv),
+                            hv,
+                            with_cache.then_some(kv),
+                        )
+                    };
+                    let what = format!("{cell:?}, n = {n}, folded {folded}, b_ih {with_b_ih}, cache {with_cache}");
+                    for r in 0..rows {
+                        let units = |v: &[f32], start: usize| back(&v[start + J0..start + J0 + n]);
+                        // the reference: the projection as `project_row` makes it (f32: the
+                        // large b_ih among the inputs make its sum ill-conditioned), then the
+                        // portable loop in f64
+                        let xs: Vec<Vec<f64>> = (0..g)
+                            .map(|k| {
+                                if !folded {
+                                    return units(&xp, r * g * h + k * h);
+                                }
                                 (0..n)
                                     .map(|j| {
-                                        let b0 = if with_b_ih { b_ih[k * h + J0 + j] as f64 } else { 0.0 };
-                                        b0 + (0..width)
-                                            .map(|i| x[r * width + i] as f64 * w[i * 4 * h + k * h + J0 + j] as f64)
-                                            .sum::<f64>()
+                                        let b0 = if with_b_ih { b_ih[k * h + J0 + j] } else { 0.0 };
+                                        (0..width).fold(b0, |v, i| v + x[r * width + i] * w[i * g * h + k * h + J0 + j])
+                                            as f64
                                     })
                                     .collect()
-                            } else {
-                                units(&xp, r * 4 * h + k * h)
-                            }
-                        })
-                        .collect();
-                    let bs: Vec<Vec<f64>> = (0..4).map(|k| units(&bias, k * h)).collect();
-                    let mut gates: Vec<Vec<f64>> =
-                        (0..4).map(|k| back(&a[r * a_row + k * n..r * a_row + (k + 1) * n])).collect();
-                    let (mut c64, mut h64) = (vec![0.0; n], vec![0.0; n]);
-                    let [g0, g1, g2, g3] = &mut gates[..] else { unreachable!() };
-                    lstm_units::<f64, false>(
-                        g0,
-                        g1,
-                        g2,
-                        g3,
-                        [&xs[0][..], &xs[1], &xs[2], &xs[3]],
-                        [&bs[0][..], &bs[1], &bs[2], &bs[3]],
-                        &units(&c_prev, r * h),
-                        &mut c64,
-                        &mut h64,
-                    );
-                    let close = |name: &str, got: &[f32], want: &[f64]| {
-                        for (j, (g, w)) in got.iter().zip(want).enumerate() {
-                            let err = (*g as f64 - w).abs() / w.abs().max(1.0);
-                            assert!(err <= 1e-6, "{what}: {name}[row {r}, unit {j}] = {g}, want {w} ({err:.1e})");
+                            })
+                            .collect();
+                        let bs: Vec<Vec<f64>> = (0..g).map(|k| units(&bias, k * h)).collect();
+                        // the products, and the GRU's slot for its recurrent part
+                        let mut gates: Vec<Vec<f64>> =
+                            (0..g).map(|k| back(&a[r * a_row + k * n..r * a_row + (k + 1) * n])).collect();
+                        gates.push(vec![0.0; n]);
+                        let (mut c64, mut h64) = (vec![0.0; n], vec![0.0; n]);
+                        let p64 = units(&prev, r * h);
+                        match &mut gates[..] {
+                            [g0, g1, g2, g3, _] => lstm_units::<f64, false>(
+                                g0,
+                                g1,
+                                g2,
+                                g3,
+                                [&xs[0][..], &xs[1], &xs[2], &xs[3]],
+                                [&bs[0][..], &bs[1], &bs[2], &bs[3]],
+                                &p64,
+                                &mut c64,
+                                &mut h64,
+                            ),
+                            [g0, g1, g2, g3] => gru_units::<f64, false>(
+                                g0,
+                                g1,
+                                g2,
+                                g3,
+                                [&xs[0][..], &xs[1], &xs[2]],
+                                [&bs[0][..], &bs[1], &bs[2]],
+                                &p64,
+                                &mut h64,
+                            ),
+                            [g0, _] => vrnn_units::<f64, false>(g0, &xs[0], &bs[0], &mut h64),
+                            _ => unreachable!(),
                         }
-                    };
-                    close("c", &c[r * h + J0..][..n], &c64);
-                    close("h", &hh[r * h + J0..][..n], &h64);
-                    if with_cache {
-                        for (k, gk) in gates.iter().enumerate() {
-                            close(&format!("cache gate {k}"), &cache[r * 4 * h + k * h + J0..][..n], gk);
+                        let close = |name: &str, got: &[f32], want: &[f64]| {
+                            for (j, (gv, wv)) in got.iter().zip(want).enumerate() {
+                                let err = (*gv as f64 - wv).abs() / wv.abs().max(1.0);
+                                assert!(err <= 1e-6, "{what}: {name}[row {r}, unit {j}] = {gv}, want {wv} ({err:.1e})");
+                            }
+                        };
+                        if is_lstm {
+                            close("c", &c[r * h + J0..][..n], &c64);
+                        }
+                        close("h", &hh[r * h + J0..][..n], &h64);
+                        if with_cache {
+                            for (k, gk) in gates.iter().take(cw).enumerate() {
+                                close(&format!("cache {k}"), &cache[r * cw * h + k * h + J0..][..n], gk);
+                            }
                         }
                     }
+                    // nothing outside the task's units (c: nothing at all but for the LSTM)
+                    let outside = |v: &[f32], row: usize, gates: usize, used: bool| {
+                        v.iter().enumerate().all(|(e, &gv)| {
+                            let (r, k, u) = (e / row.max(1), e % row.max(1) / h, e % h);
+                            let ours = used && r < rows && k < gates && (J0..J0 + n).contains(&u);
+                            ours || gv.to_bits() == POISON.to_bits()
+                        })
+                    };
+                    assert!(outside(&c, h, 1, is_lstm) && outside(&hh, h, 1, true), "{what}: c or h written outside");
+                    assert!(outside(&cache, cw * h, cw, with_cache), "{what}: cache written outside");
                 }
-                // nothing outside the task's units (nor the cache when there is none)
-                let outside = |v: &[f32], row: usize, gates: usize, used: bool| {
-                    v.iter().enumerate().all(|(e, &g)| {
-                        let (r, k, u) = (e / row, e % row / h, e % h);
-                        let ours = used && r < rows && k < gates && (J0..J0 + n).contains(&u);
-                        ours || g.to_bits() == POISON.to_bits()
-                    })
-                };
-                assert!(outside(&c, h, 1, true) && outside(&hh, h, 1, true), "{what}: c or h written outside");
-                assert!(outside(&cache, 4 * h, 4, with_cache), "{what}: cache written outside");
             }
         }
     }

@@ -56,6 +56,7 @@ pub(super) use x86::*;
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::*;
+    use crate::backend::Cell;
 
     #[inline]
     #[target_feature(enable = "avx512f")]
@@ -136,81 +137,53 @@ mod x86 {
         unsafe { _mm512_maskz_loadu_ps(m, s.as_ptr().add(j)) }
     }
 
-    /// # Safety
-    /// As `load`.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn store(s: &mut [f32], j: usize, m: __mmask16, v: __m512) {
-        unsafe { _mm512_mask_storeu_ps(s.as_mut_ptr().add(j), m, v) }
-    }
-
-    /// `x + bias + a` of lanes `j..` (the order of the portable loops' sums).
-    ///
-    /// # Safety
-    /// As `load`.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn pre(x: &[f32], bias: &[f32], a: &[f32], j: usize, m: __mmask16) -> __m512 {
-        unsafe { _mm512_add_ps(_mm512_add_ps(load(x, j, m), load(bias, j, m)), load(a, j, m)) }
-    }
-
-    /// `rnn::gru_units` for f32: the same arguments, results and slice lengths.
-    ///
-    /// # Safety
-    /// The CPU has AVX-512F (`available()`); every slice holds at least `h.len()` elements.
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn gru_units(
-        ar: &mut [f32],
-        az: &mut [f32],
-        an: &mut [f32],
-        a_rec: &mut [f32],
-        x: [&[f32]; 3],
-        bias: [&[f32]; 3],
-        h_prev: &[f32],
-        h: &mut [f32],
-    ) {
-        let n = h.len();
-        for s in [&*ar, &*az, &*an, &*a_rec, x[0], x[1], x[2], bias[0], bias[1], bias[2], h_prev] {
-            assert!(s.len() >= n);
-        }
-        for j in (0..n).step_by(16) {
-            let m = lanes(j, n);
-            let r = sigmoid(pre(x[0], bias[0], ar, j, m));
-            let z = sigmoid(pre(x[1], bias[1], az, j, m));
-            let rec = _mm512_add_ps(load(bias[2], j, m), load(an, j, m));
-            let nn = tanh(_mm512_add_ps(load(x[2], j, m), _mm512_mul_ps(r, rec)));
-            let hj =
-                _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), z), nn), _mm512_mul_ps(z, load(h_prev, j, m)));
-            store(h, j, m, hj);
-            store(ar, j, m, r);
-            store(az, j, m, z);
-            store(an, j, m, nn);
-            store(a_rec, j, m, rec);
-        }
-    }
-
-    /// `rnn::vrnn_units` for f32.
-    ///
-    /// # Safety
-    /// As `gru_units`.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn vrnn_units(a: &[f32], x: &[f32], bias: &[f32], h: &mut [f32]) {
-        let n = h.len();
-        assert!(a.len() >= n && x.len() >= n && bias.len() >= n);
-        for j in (0..n).step_by(16) {
-            let m = lanes(j, n);
-            store(h, j, m, tanh(pre(x, bias, a, j, m)));
-        }
-    }
-
-    /// Where `lstm_task` finds a row's input projections (gate k, unit j of batch row r).
+    /// Where `gates_task` finds a row's input projections (gate k, unit j of batch row r).
     pub enum TaskInput<'a> {
         /// `xp[r·row + k·gate + j]`
         Projected { xp: &'a [f32], row: usize, gate: usize },
         /// Made here from a narrow input (`rnn::project_row`, in its order of operations):
         /// `b_ih[k·gate + j] + Σ_i x[r·width + i]·w[i·w_in + k·gate + j]` (no `b_ih`: from 0).
         Folded { x: &'a [f32], width: usize, w: &'a [f32], w_in: usize, gate: usize, b_ih: Option<&'a [f32]> },
+    }
+
+    impl TaskInput<'_> {
+        /// Lanes `j..` (mask `m`) of gate k's projection of row r.
+        ///
+        /// # Safety
+        /// The slices hold those lanes (`gates_task` checks).
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn lanes(&self, r: usize, k: usize, j: usize, m: __mmask16) -> __m512 {
+            unsafe {
+                match *self {
+                    TaskInput::Projected { xp, row, gate } => load(xp, r * row + k * gate + j, m),
+                    TaskInput::Folded { x, width, w, w_in, gate, b_ih } => {
+                        let mut v = match b_ih {
+                            Some(b) => load(b, k * gate + j, m),
+                            None => _mm512_setzero_ps(),
+                        };
+                        for i in 0..width {
+                            let wv = load(w, i * w_in + k * gate + j, m);
+                            v = _mm512_add_ps(v, _mm512_mul_ps(splat(*x.get_unchecked(r * width + i)), wv));
+                        }
+                        v
+                    }
+                }
+            }
+        }
+
+        /// Whether the slices hold `rows` rows of `gates` gates of `n` units.
+        fn holds(&self, rows: usize, gates: usize, n: usize) -> bool {
+            match *self {
+                TaskInput::Projected { xp, row, gate } => xp.len() >= (rows - 1) * row + (gates - 1) * gate + n,
+                TaskInput::Folded { x, width, w, w_in, gate, b_ih } => {
+                    let span = (gates - 1) * gate + n;
+                    x.len() >= rows * width
+                        && (width == 0 || w.len() >= (width - 1) * w_in + span)
+                        && b_ih.is_none_or(|b| b.len() >= span)
+                }
+            }
+        }
     }
 
     /// Output rows that several tasks write, each its own units: `ptr[r·row + j]` for j < n
@@ -222,21 +195,34 @@ mod x86 {
         pub row: usize,
     }
 
-    /// A task's LSTM gates, all its batch rows in one call (`rnn::forward_task`): row r's
-    /// products `a[r·a_row + k·n + j]` (gate k, unit j), input projections (`input`), biases
-    /// `bias[k·gate + j]`, `c_prev[r·state_row + j]` → `c`, `h` (same strides); the
-    /// activations i, f, g, o into `cache` (`cache.row` per batch row, `gate` per gate) when
-    /// there is one, else nowhere. The arithmetic of `rnn::project_row` and `rnn::lstm_units`
-    /// in their order, with this module's `sigmoid` and `tanh`. One call per task, not per
-    /// row: the ~20 constants are set up once, the slices checked once, the projection of a
-    /// folded input never stored.
+    impl Rows {
+        /// # Safety
+        /// `r·row + off + 16` is within `len` where the mask `m` has lanes (`gates_task`
+        /// checks), and these are this task's units.
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn store(&self, r: usize, off: usize, m: __mmask16, v: __m512) {
+            unsafe { _mm512_mask_storeu_ps(self.ptr.add(r * self.row + off), m, v) }
+        }
+    }
+
+    /// A task's gates, all its batch rows in one call (`rnn::forward_task`): row r's products
+    /// `a[r·a_row + k·n + j]` (gate k, unit j), input projections (`input`), biases
+    /// `bias[k·gate + j]`, and `prev[r·state_row + j]` (LSTM: `c_prev`; GRU: `h_prev`;
+    /// VRNN: not read) → `c` (LSTM) and `h`, with the same strides; the cached values (LSTM
+    /// i, f, g, o; GRU r, z, n and `W_hn·h + b_hn`) into `cache` (`cache.row` per batch row,
+    /// `gate` per gate) when there is one, else nowhere. The arithmetic of `rnn::project_row`
+    /// and `rnn::{lstm,gru,vrnn}_units` in their order, with this module's `sigmoid` and
+    /// `tanh`. One call per task, not per row: the ~20 constants are set up once, the slices
+    /// checked once, and a folded input's projection is never stored.
     ///
     /// # Safety
     /// The CPU has AVX-512F. `c`, `h` and `cache` are valid for writes of this task's units
     /// (see `Rows`) and nobody else touches those while this runs; their lengths are checked.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn lstm_task(
+    pub unsafe fn gates_task(
+        cell: Cell,
         rows: usize,
         n: usize,
         a: &[f32],
@@ -244,67 +230,71 @@ mod x86 {
         input: &TaskInput<'_>,
         bias: &[f32],
         gate: usize,
-        c_prev: &[f32],
+        prev: &[f32],
         state_row: usize,
-        c: Rows,
+        c: Option<Rows>,
         h: Rows,
         cache: Option<Rows>,
     ) {
         if rows == 0 || n == 0 {
             return;
         }
-        let last_row = |row: usize| (rows - 1) * row;
-        assert!(a.len() >= last_row(a_row) + 4 * n && bias.len() >= 3 * gate + n);
-        assert!(c_prev.len() >= last_row(state_row) + n);
-        for o in [c, h] {
-            assert!(o.row == state_row && o.len >= last_row(o.row) + n);
+        let g = cell.gates();
+        let last = |row: usize| (rows - 1) * row;
+        assert!(a.len() >= last(a_row) + g * n && bias.len() >= (g - 1) * gate + n && input.holds(rows, g, n));
+        assert!(matches!(cell, Cell::Vrnn) || prev.len() >= last(state_row) + n);
+        assert_eq!(c.is_some(), matches!(cell, Cell::Lstm), "gates_task: c is the LSTM's alone");
+        for o in c.iter().chain([&h]) {
+            assert!(o.row == state_row && o.len >= last(o.row) + n);
         }
         if let Some(o) = cache {
-            assert!(o.len >= last_row(o.row) + 3 * gate + n);
+            assert!(cell.cache_width() > 0 && o.len >= last(o.row) + (cell.cache_width() - 1) * gate + n);
         }
-        match *input {
-            TaskInput::Projected { xp, row, gate: xg } => assert!(xp.len() >= last_row(row) + 3 * xg + n),
-            TaskInput::Folded { x, width, w, w_in, gate: wg, b_ih } => {
-                assert!(x.len() >= rows * width && (width == 0 || w.len() >= (width - 1) * w_in + 3 * wg + n));
-                assert!(b_ih.is_none_or(|b| b.len() >= 3 * wg + n));
-            }
-        }
-        for r in 0..rows {
-            for j in (0..n).step_by(16) {
-                let m = lanes(j, n);
-                // this row's projection of gate k, lanes j..
-                let x = |k: usize| unsafe {
-                    match *input {
-                        TaskInput::Projected { xp, row, gate: xg } => load(xp, r * row + k * xg + j, m),
-                        TaskInput::Folded { x, width, w, w_in, gate: wg, b_ih } => {
-                            let mut v = match b_ih {
-                                Some(b) => load(b, k * wg + j, m),
-                                None => _mm512_setzero_ps(),
-                            };
-                            for i in 0..width {
-                                let wv = load(w, i * w_in + k * wg + j, m);
-                                v = _mm512_add_ps(v, _mm512_mul_ps(splat(*x.get_unchecked(r * width + i)), wv));
+        // SAFETY (loads and stores below): lanes of `m` from j on are within the checks above
+        unsafe {
+            // x + bias + a of gate k (`pre`'s order)
+            let z = |r: usize, k: usize, j: usize, m| {
+                _mm512_add_ps(
+                    _mm512_add_ps(input.lanes(r, k, j, m), load(bias, k * gate + j, m)),
+                    load(a, r * a_row + k * n + j, m),
+                )
+            };
+            for r in 0..rows {
+                for j in (0..n).step_by(16) {
+                    let m = lanes(j, n);
+                    match cell {
+                        Cell::Lstm => {
+                            let (i, f, gg, o) = (
+                                sigmoid(z(r, 0, j, m)),
+                                sigmoid(z(r, 1, j, m)),
+                                tanh(z(r, 2, j, m)),
+                                sigmoid(z(r, 3, j, m)),
+                            );
+                            let cj =
+                                _mm512_add_ps(_mm512_mul_ps(f, load(prev, r * state_row + j, m)), _mm512_mul_ps(i, gg));
+                            c.unwrap_unchecked().store(r, j, m, cj);
+                            h.store(r, j, m, _mm512_mul_ps(o, tanh(cj)));
+                            if let Some(cc) = cache {
+                                for (k, v) in [i, f, gg, o].into_iter().enumerate() {
+                                    cc.store(r, k * gate + j, m, v);
+                                }
                             }
-                            v
                         }
-                    }
-                };
-                // `pre`: x + bias + a, in that order
-                let z = |k: usize| unsafe {
-                    _mm512_add_ps(_mm512_add_ps(x(k), load(bias, k * gate + j, m)), load(a, r * a_row + k * n + j, m))
-                };
-                let i = sigmoid(z(0));
-                let f = sigmoid(z(1));
-                let g = tanh(z(2));
-                let o = sigmoid(z(3));
-                let cj = _mm512_add_ps(_mm512_mul_ps(f, load(c_prev, r * state_row + j, m)), _mm512_mul_ps(i, g));
-                unsafe {
-                    _mm512_mask_storeu_ps(c.ptr.add(r * c.row + j), m, cj);
-                    _mm512_mask_storeu_ps(h.ptr.add(r * h.row + j), m, _mm512_mul_ps(o, tanh(cj)));
-                    if let Some(cc) = cache {
-                        for (k, v) in [i, f, g, o].into_iter().enumerate() {
-                            _mm512_mask_storeu_ps(cc.ptr.add(r * cc.row + k * gate + j), m, v);
+                        Cell::Gru => {
+                            let (rg, zg) = (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)));
+                            let rec = _mm512_add_ps(load(bias, 2 * gate + j, m), load(a, r * a_row + 2 * n + j, m));
+                            let nn = tanh(_mm512_add_ps(input.lanes(r, 2, j, m), _mm512_mul_ps(rg, rec)));
+                            let hp = load(prev, r * state_row + j, m);
+                            let hj =
+                                _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), zg), nn), _mm512_mul_ps(zg, hp));
+                            h.store(r, j, m, hj);
+                            if let Some(cc) = cache {
+                                for (k, v) in [rg, zg, nn, rec].into_iter().enumerate() {
+                                    cc.store(r, k * gate + j, m, v);
+                                }
+                            }
                         }
+                        Cell::Vrnn => h.store(r, j, m, tanh(z(r, 0, j, m))),
                     }
                 }
             }
