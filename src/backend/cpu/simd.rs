@@ -1,7 +1,8 @@
 //! Hand-vectorised f32 gate loops for CPUs with AVX-512: the recurrent forward's activations
 //! in about half the instructions of the portable loops (`rnn::lstm_units` and its siblings,
-//! which stay the reference and run everywhere else, f64 included). Also the transposed copy
-//! that the forward's packed weights are made with (`transpose`).
+//! which stay the reference and run everywhere else, f64 included), a step task's rows in one
+//! call (`gates_task`). Also the transposed copy that the forward's packed weights are made
+//! with (`transpose`).
 //!
 //! What makes them cheaper than the auto-vectorised loops: 2ⁿ by `vscalefps` and n by
 //! `vrndscaleps` (no integer round trip), the sigmoids' division as a 14-bit reciprocal and one
