@@ -135,7 +135,15 @@ mod x86 {
     #[inline]
     #[target_feature(enable = "avx512f")]
     unsafe fn load(s: &[f32], j: usize, m: __mmask16) -> __m512 {
-        unsafe { _mm512_maskz_loadu_ps(m, s.as_ptr().add(j)) }
+        // a plain load for whole vectors: a constant mask folds the branch away (masked
+        // stores cost more than plain ones on Zen 4 / 5)
+        unsafe {
+            if m == 0xffff {
+                _mm512_loadu_ps(s.as_ptr().add(j))
+            } else {
+                _mm512_maskz_loadu_ps(m, s.as_ptr().add(j))
+            }
+        }
     }
 
     /// Where `gates_task` finds a row's input projections (gate k, unit j of batch row r).
@@ -203,7 +211,14 @@ mod x86 {
         #[inline]
         #[target_feature(enable = "avx512f")]
         unsafe fn store(&self, r: usize, off: usize, m: __mmask16, v: __m512) {
-            unsafe { _mm512_mask_storeu_ps(self.ptr.add(r * self.row + off), m, v) }
+            unsafe {
+                let p = self.ptr.add(r * self.row + off);
+                if m == 0xffff {
+                    _mm512_storeu_ps(p, v)
+                } else {
+                    _mm512_mask_storeu_ps(p, m, v)
+                }
+            }
         }
     }
 
@@ -260,43 +275,42 @@ mod x86 {
                     load(a, r * a_row + k * n + j, m),
                 )
             };
-            for r in 0..rows {
-                for j in (0..n).step_by(16) {
-                    let m = lanes(j, n);
-                    match cell {
-                        Cell::Lstm => {
-                            let (i, f, gg, o) = (
-                                sigmoid(z(r, 0, j, m)),
-                                sigmoid(z(r, 1, j, m)),
-                                tanh(z(r, 2, j, m)),
-                                sigmoid(z(r, 3, j, m)),
-                            );
-                            let cj =
-                                _mm512_add_ps(_mm512_mul_ps(f, load(prev, r * state_row + j, m)), _mm512_mul_ps(i, gg));
-                            c.unwrap_unchecked().store(r, j, m, cj);
-                            h.store(r, j, m, _mm512_mul_ps(o, tanh(cj)));
-                            if let Some(cc) = cache {
-                                for (k, v) in [i, f, gg, o].into_iter().enumerate() {
-                                    cc.store(r, k * gate + j, m, v);
-                                }
-                            }
+            // lanes j.. of row r (`m`: a constant all-ones mask in the loop over whole vectors)
+            let units = |r: usize, j: usize, m: __mmask16| match cell {
+                Cell::Lstm => {
+                    let (i, f, gg, o) =
+                        (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)), tanh(z(r, 2, j, m)), sigmoid(z(r, 3, j, m)));
+                    let cj = _mm512_add_ps(_mm512_mul_ps(f, load(prev, r * state_row + j, m)), _mm512_mul_ps(i, gg));
+                    c.unwrap_unchecked().store(r, j, m, cj);
+                    h.store(r, j, m, _mm512_mul_ps(o, tanh(cj)));
+                    if let Some(cc) = cache {
+                        for (k, v) in [i, f, gg, o].into_iter().enumerate() {
+                            cc.store(r, k * gate + j, m, v);
                         }
-                        Cell::Gru => {
-                            let (rg, zg) = (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)));
-                            let rec = _mm512_add_ps(load(bias, 2 * gate + j, m), load(a, r * a_row + 2 * n + j, m));
-                            let nn = tanh(_mm512_add_ps(input.lanes(r, 2, j, m), _mm512_mul_ps(rg, rec)));
-                            let hp = load(prev, r * state_row + j, m);
-                            let hj =
-                                _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), zg), nn), _mm512_mul_ps(zg, hp));
-                            h.store(r, j, m, hj);
-                            if let Some(cc) = cache {
-                                for (k, v) in [rg, zg, nn, rec].into_iter().enumerate() {
-                                    cc.store(r, k * gate + j, m, v);
-                                }
-                            }
-                        }
-                        Cell::Vrnn => h.store(r, j, m, tanh(z(r, 0, j, m))),
                     }
+                }
+                Cell::Gru => {
+                    let (rg, zg) = (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)));
+                    let rec = _mm512_add_ps(load(bias, 2 * gate + j, m), load(a, r * a_row + 2 * n + j, m));
+                    let nn = tanh(_mm512_add_ps(input.lanes(r, 2, j, m), _mm512_mul_ps(rg, rec)));
+                    let hp = load(prev, r * state_row + j, m);
+                    let hj = _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), zg), nn), _mm512_mul_ps(zg, hp));
+                    h.store(r, j, m, hj);
+                    if let Some(cc) = cache {
+                        for (k, v) in [rg, zg, nn, rec].into_iter().enumerate() {
+                            cc.store(r, k * gate + j, m, v);
+                        }
+                    }
+                }
+                Cell::Vrnn => h.store(r, j, m, tanh(z(r, 0, j, m))),
+            };
+            let whole = n - n % 16;
+            for r in 0..rows {
+                for j in (0..whole).step_by(16) {
+                    units(r, j, 0xffff);
+                }
+                if whole < n {
+                    units(r, whole, lanes(whole, n));
                 }
             }
         }
