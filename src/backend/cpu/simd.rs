@@ -275,42 +275,55 @@ mod x86 {
                     load(a, r * a_row + k * n + j, m),
                 )
             };
-            // lanes j.. of row r (`m`: a constant all-ones mask in the loop over whole vectors)
-            let units = |r: usize, j: usize, m: __mmask16| match cell {
-                Cell::Lstm => {
-                    let (i, f, gg, o) =
-                        (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)), tanh(z(r, 2, j, m)), sigmoid(z(r, 3, j, m)));
-                    let cj = _mm512_add_ps(_mm512_mul_ps(f, load(prev, r * state_row + j, m)), _mm512_mul_ps(i, gg));
-                    c.unwrap_unchecked().store(r, j, m, cj);
-                    h.store(r, j, m, _mm512_mul_ps(o, tanh(cj)));
-                    if let Some(cc) = cache {
-                        for (k, v) in [i, f, gg, o].into_iter().enumerate() {
-                            cc.store(r, k * gate + j, m, v);
+            // lanes j.. of row r; a macro, not a closure, so that the whole-vector loop's
+            // constant mask is folded into plain loads and stores (a closure called from two
+            // places was not inlined)
+            macro_rules! units {
+                ($r:expr, $j:expr, $m:expr) => {{
+                    let (r, j, m): (usize, usize, __mmask16) = ($r, $j, $m);
+                    match cell {
+                        Cell::Lstm => {
+                            let (i, f, gg, o) = (
+                                sigmoid(z(r, 0, j, m)),
+                                sigmoid(z(r, 1, j, m)),
+                                tanh(z(r, 2, j, m)),
+                                sigmoid(z(r, 3, j, m)),
+                            );
+                            let cj =
+                                _mm512_add_ps(_mm512_mul_ps(f, load(prev, r * state_row + j, m)), _mm512_mul_ps(i, gg));
+                            c.unwrap_unchecked().store(r, j, m, cj);
+                            h.store(r, j, m, _mm512_mul_ps(o, tanh(cj)));
+                            if let Some(cc) = cache {
+                                for (k, v) in [i, f, gg, o].into_iter().enumerate() {
+                                    cc.store(r, k * gate + j, m, v);
+                                }
+                            }
                         }
-                    }
-                }
-                Cell::Gru => {
-                    let (rg, zg) = (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)));
-                    let rec = _mm512_add_ps(load(bias, 2 * gate + j, m), load(a, r * a_row + 2 * n + j, m));
-                    let nn = tanh(_mm512_add_ps(input.lanes(r, 2, j, m), _mm512_mul_ps(rg, rec)));
-                    let hp = load(prev, r * state_row + j, m);
-                    let hj = _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), zg), nn), _mm512_mul_ps(zg, hp));
-                    h.store(r, j, m, hj);
-                    if let Some(cc) = cache {
-                        for (k, v) in [rg, zg, nn, rec].into_iter().enumerate() {
-                            cc.store(r, k * gate + j, m, v);
+                        Cell::Gru => {
+                            let (rg, zg) = (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)));
+                            let rec = _mm512_add_ps(load(bias, 2 * gate + j, m), load(a, r * a_row + 2 * n + j, m));
+                            let nn = tanh(_mm512_add_ps(input.lanes(r, 2, j, m), _mm512_mul_ps(rg, rec)));
+                            let hp = load(prev, r * state_row + j, m);
+                            let hj =
+                                _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), zg), nn), _mm512_mul_ps(zg, hp));
+                            h.store(r, j, m, hj);
+                            if let Some(cc) = cache {
+                                for (k, v) in [rg, zg, nn, rec].into_iter().enumerate() {
+                                    cc.store(r, k * gate + j, m, v);
+                                }
+                            }
                         }
+                        Cell::Vrnn => h.store(r, j, m, tanh(z(r, 0, j, m))),
                     }
-                }
-                Cell::Vrnn => h.store(r, j, m, tanh(z(r, 0, j, m))),
-            };
+                }};
+            }
             let whole = n - n % 16;
             for r in 0..rows {
                 for j in (0..whole).step_by(16) {
-                    units(r, j, 0xffff);
+                    units!(r, j, 0xffff);
                 }
                 if whole < n {
-                    units(r, whole, lanes(whole, n));
+                    units!(r, whole, lanes(whole, n));
                 }
             }
         }
