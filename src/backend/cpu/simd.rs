@@ -135,8 +135,9 @@ mod x86 {
     #[inline]
     #[target_feature(enable = "avx512f")]
     unsafe fn load(s: &[f32], j: usize, m: __mmask16) -> __m512 {
-        // a plain load for whole vectors: a constant mask folds the branch away (masked
-        // stores cost more than plain ones on Zen 4 / 5)
+        // a plain load for whole vectors, where a constant mask folds the branch away (the
+        // masked forms cost more: the LSTM gates with every load and store masked ran 1.15x as
+        // long in an L1-resident microbenchmark on Zen 5)
         unsafe {
             if m == 0xffff {
                 _mm512_loadu_ps(s.as_ptr().add(j))
