@@ -454,16 +454,16 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                 b_ih: inp.b_ih.map(|bi| &f(bi)[md * gh + j0..]),
             },
         };
-        let rows = (b - 1) * h + n;
+        let prev_len = (b - 1) * h + n;
         // SAFETY: the CPU has AVX-512F; step t is only read, and units `units` of step t+1
         // (and of the cache's step t) are this task's alone
         unsafe {
             let (prev, c) = match s.cell {
                 Cell::Lstm => {
                     let cs = ctx.cs.as_ref().unwrap();
-                    (cs.get(state(md, t) + j0, rows), Some(cs.rows(state(md, t + 1) + j0, h)))
+                    (cs.get(state(md, t) + j0, prev_len), Some(cs.rows(state(md, t + 1) + j0, h)))
                 }
-                Cell::Gru => (ctx.hs.get(state(md, t) + j0, rows), None),
+                Cell::Gru => (ctx.hs.get(state(md, t) + j0, prev_len), None),
                 Cell::Vrnn => (&[][..], None),
             };
             simd::gates_task(
@@ -476,7 +476,6 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                 &f(ctx.bias)[md * gh + j0..],
                 h,
                 f(prev),
-                h,
                 c,
                 ctx.hs.rows(state(md, t + 1) + j0, h),
                 ctx.cache.filter(|_| cw > 0).map(|c| c.rows((md * tt + t) * b * cw * h + j0, cw * h)),
@@ -1025,7 +1024,6 @@ mod tests {
                             &bias[J0..],
                             h,
                             &prev[J0..],
-                            h,
                             is_lstm.then_some(cv),
                             hv,
                             with_cache.then_some(kv),

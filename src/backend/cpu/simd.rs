@@ -225,8 +225,8 @@ mod x86 {
 
     /// A task's gates, all its batch rows in one call (`rnn::forward_task`): row r's products
     /// `a[r·a_row + k·n + j]` (gate k, unit j), input projections (`input`), biases
-    /// `bias[k·gate + j]`, and `prev[r·state_row + j]` (LSTM: `c_prev`; GRU: `h_prev`;
-    /// VRNN: not read) → `c` (LSTM) and `h`, with the same strides; the cached values (LSTM
+    /// `bias[k·gate + j]`, and `prev[r·h.row + j]` (LSTM: `c_prev`; GRU: `h_prev`; VRNN: not
+    /// read) → `c` (LSTM) and `h`, with the same row stride; the cached values (LSTM
     /// i, f, g, o; GRU r, z, n and `W_hn·h + b_hn`) into `cache` (`cache.row` per batch row,
     /// `gate` per gate) when there is one, else nowhere. The arithmetic of `rnn::project_row`
     /// and `rnn::{lstm,gru,vrnn}_units` in their order, with this module's `sigmoid` and
@@ -248,7 +248,6 @@ mod x86 {
         bias: &[f32],
         gate: usize,
         prev: &[f32],
-        state_row: usize,
         c: Option<Rows>,
         h: Rows,
         cache: Option<Rows>,
@@ -256,7 +255,7 @@ mod x86 {
         if rows == 0 || n == 0 {
             return;
         }
-        let g = cell.gates();
+        let (g, state_row) = (cell.gates(), h.row);
         let last = |row: usize| (rows - 1) * row;
         assert!(a.len() >= last(a_row) + g * n && bias.len() >= (g - 1) * gate + n && input.holds(rows, g, n));
         assert!(matches!(cell, Cell::Vrnn) || prev.len() >= last(state_row) + n);
