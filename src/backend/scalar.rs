@@ -235,11 +235,12 @@ unsafe fn step_product_gemm<T: Scalar>(
     T::gemm_raw(m, k, n, T::ONE, a, lda as isize, 1, p, n as isize, 1, T::ZERO, c, ldc as isize, 1)
 }
 
-/// `Scalar::step_product` for f32: on AVX-512, the microkernels `gemm` itself would run, with
-/// its blocking for such a call (the problem transposed so that the panel's `n` units are the
-/// microkernel's rows, 16 per vector; the batch rows 6 at a time; `k` in blocks of 512, the
-/// later blocks added to the first), so the results are `gemm_raw`'s bit for bit
-/// (`step_products_match_gemm`). Other shapes (one batch row: acting) and CPUs take `gemm_raw`.
+/// `Scalar::step_product` for f32: on AVX-512 (else AVX2 + FMA), the microkernels `gemm` itself
+/// would run, with its blocking for such a call (the problem transposed so that the panel's `n`
+/// units are the microkernel's rows, 16 per vector on AVX-512, 8 on AVX2; the batch rows 6 at a
+/// time; `k` in blocks of 512, the later blocks added to the first), so the results are
+/// `gemm_raw`'s bit for bit (`step_products_match_gemm`). Other shapes (one batch row: acting)
+/// and CPUs take `gemm_raw`.
 #[allow(clippy::too_many_arguments)]
 unsafe fn step_product_f32(
     m: usize,
@@ -251,26 +252,115 @@ unsafe fn step_product_f32(
     c: *mut f32,
     ldc: usize,
 ) {
+    for (path, run) in step_product_paths() {
+        if path.takes(m, k, n) {
+            return run(m, k, n, a, lda, p, c, ldc);
+        }
+    }
+    step_product_gemm(m, k, n, a, lda, p, c, ldc)
+}
+
+/// A way `step_product_f32` can run on this CPU, and the shapes it takes.
+#[doc(hidden)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepPath {
+    Avx512,
+    Fma,
+}
+
+impl StepPath {
+    /// `gemm` takes other paths for one row (a matrix-vector product) and for k ≤ 2.
+    pub fn takes(self, m: usize, k: usize, n: usize) -> bool {
+        let lanes = match self {
+            StepPath::Avx512 => 16,
+            StepPath::Fma => 8,
+        };
+        (2..=64).contains(&m) && n.is_multiple_of(lanes) && (lanes..=64).contains(&n) && k > 2
+    }
+}
+
+/// `step_product_f32`'s microkernel paths this CPU has, first choice first, for tests that run
+/// each of them against `gemm_raw` (on an AVX-512 machine both: the AVX2 one is otherwise only
+/// taken on CPUs without AVX-512). None off x86-64.
+#[doc(hidden)]
+#[allow(clippy::type_complexity)]
+pub fn step_product_paths(
+) -> impl Iterator<Item = (StepPath, unsafe fn(usize, usize, usize, *const f32, usize, *const f32, *mut f32, usize))> {
     #[cfg(target_arch = "x86_64")]
-    // (gemm takes other paths for one row (a matrix-vector product) and for k ≤ 2)
-    if (2..=64).contains(&m) && n.is_multiple_of(16) && (16..=64).contains(&n) && k > 2 && avx512() {
-        let kernels = &gemm_f32::microkernel::avx512f::f32::UKR[n / 16 - 1];
-        let mut depth = 0;
-        while depth < k {
-            let kb = (k - depth).min(512);
-            // the first block overwrites C, the others add to it (gemm's alpha = 0, then 1)
-            let (alpha, status) = if depth == 0 { (0.0, 0) } else { (1.0, 1) };
-            let lhs = p.add(depth * n);
-            let mut r0 = 0;
-            while r0 < m {
-                let nr = (m - r0).min(6);
+    let (avx512, fma) = (
+        std::is_x86_feature_detected!("avx512f"),
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+    );
+    #[cfg(target_arch = "x86_64")]
+    let paths = [
+        avx512.then_some((StepPath::Avx512, step_product_avx512 as unsafe fn(_, _, _, _, _, _, _, _))),
+        fma.then_some((StepPath::Fma, step_product_fma as unsafe fn(_, _, _, _, _, _, _, _))),
+    ];
+    #[cfg(not(target_arch = "x86_64"))]
+    let paths: [Option<(StepPath, unsafe fn(usize, usize, usize, *const f32, usize, *const f32, *mut f32, usize))>;
+        0] = [];
+    paths.into_iter().flatten()
+}
+
+/// gemm's microkernels, `[vectors − 1][batch rows − 1]` (gemm-common's `MicroKernelFn`).
+#[cfg(target_arch = "x86_64")]
+type Ukr<const V: usize> = [[unsafe fn(
+    usize,
+    usize,
+    usize,
+    *mut f32,
+    *const f32,
+    *const f32,
+    isize,
+    isize,
+    isize,
+    isize,
+    isize,
+    f32,
+    f32,
+    u8,
+    bool,
+    bool,
+    bool,
+    *const f32,
+); 6]; V];
+
+/// The step product through `ukr` (see `step_product_f32`): for each 512-deep block of `k`,
+/// each group of up to 6 batch rows and each group of up to `ukr.len()` vectors of units.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn step_product_ukr<const V: usize>(
+    ukr: &Ukr<V>,
+    lanes: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+    a: *const f32,
+    lda: usize,
+    p: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    let mut depth = 0;
+    while depth < k {
+        let kb = (k - depth).min(512);
+        // the first block overwrites C, the others add to it (gemm's alpha = 0, then 1)
+        let (alpha, status) = if depth == 0 { (0.0, 0) } else { (1.0, 1) };
+        let mut r0 = 0;
+        while r0 < m {
+            let nr = (m - r0).min(6);
+            let mut u0 = 0;
+            while u0 < n {
+                let mr = (n - u0).min(V * lanes);
+                let lhs = p.add(depth * n + u0);
                 // (m, n, k, dst, lhs, rhs, dst_cs, dst_rs, lhs_cs, rhs_rs, rhs_cs, alpha, beta,
                 // alpha_status, conj_dst, conj_lhs, conj_rhs, next_lhs)
-                kernels[nr - 1](
-                    n,
+                ukr[mr / lanes - 1][nr - 1](
+                    mr,
                     nr,
                     kb,
-                    c.add(r0 * ldc),
+                    c.add(r0 * ldc + u0),
                     lhs,
                     a.add(r0 * lda + depth),
                     ldc as isize,
@@ -286,18 +376,50 @@ unsafe fn step_product_f32(
                     false,
                     lhs,
                 );
-                r0 += nr;
+                u0 += mr;
             }
-            depth += kb;
+            r0 += nr;
         }
-        return;
+        depth += kb;
     }
-    step_product_gemm(m, k, n, a, lda, p, c, ldc)
 }
 
+/// AVX-512: one call per batch-row group covers all `n ≤ 64` units (4 vectors of 16).
 #[cfg(target_arch = "x86_64")]
-fn avx512() -> bool {
-    std::is_x86_feature_detected!("avx512f")
+#[allow(clippy::too_many_arguments)]
+unsafe fn step_product_avx512(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: *const f32,
+    lda: usize,
+    p: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    assert!(StepPath::Avx512.takes(m, k, n) && std::is_x86_feature_detected!("avx512f"));
+    step_product_ukr(&gemm_f32::microkernel::avx512f::f32::UKR, 16, m, k, n, a, lda, p, c, ldc)
+}
+
+/// AVX2 + FMA: gemm's kernels there are at most 2 vectors of 8 units wide, so 16 units a call
+/// (through `gemm_raw`, with its per-call planning: a layer step's products 1.1-1.15x as long,
+/// the one-thread forward + BPTT 1.02-1.09x; session 14, on Zen 5 with AVX-512 hidden).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn step_product_fma(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: *const f32,
+    lda: usize,
+    p: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    assert!(
+        StepPath::Fma.takes(m, k, n) && std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    );
+    step_product_ukr(&gemm_f32::microkernel::fma::f32::UKR, 8, m, k, n, a, lda, p, c, ldc)
 }
 
 #[inline(always)]

@@ -154,7 +154,8 @@ pub fn thread_counts(list: &[usize]) -> Vec<usize> {
     }
 }
 
-/// The machine, for the tables: CPU model, cores, L2 per core (as the CPU backend reads it).
+/// The machine, for the tables: CPU model, cores, L2 per core (as the CPU backend reads it),
+/// and the widest vector kernels the CPU backend runs on it.
 pub fn machine() -> String {
     let model = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
@@ -165,5 +166,27 @@ pub fn machine() -> String {
         })
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    format!("{model}, {cores} cores, L2 {} KiB per core", crate::backend::cpu::l2_bytes() / 1024)
+    format!("{model}, {cores} cores, L2 {} KiB per core, {}", crate::backend::cpu::l2_bytes() / 1024, simd_tier())
+}
+
+/// "AVX-512", "AVX2 + FMA" or the portable build's ("SSE2" on x86-64, "NEON" on aarch64).
+fn simd_tier() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            "AVX-512"
+        } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            "AVX2 + FMA"
+        } else {
+            "SSE2"
+        }
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        "NEON"
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        "portable"
+    }
 }

@@ -1,0 +1,171 @@
+#!/usr/bin/env python3
+"""Issue 14's comparison with PyTorch on this machine, in one command.
+
+Runs N windows one after the other, each the three benchmarks that issue 14's goals are read
+from (`bench rnn`, `bench update`, and the small RSAC/SAC update), with PyTorch timed in the
+same invocations, its samples interleaved with ours (ABBA). Then it prints one markdown table,
+a column per window, of rocp / torch ratios, and the goals checked in every window:
+
+- RSAC update at T=200 at most 0.8x PyTorch's time;
+- LSTM forward unroll at most 1.0x;
+- no row slower than PyTorch (ratio above 1).
+
+Usage: scripts/vs_torch.py [--windows 3] [--torch PYTHON] [--bin target/release/rocp-gpu]
+       [--out DIR] [--isa native|avx2]
+Each window's raw output goes to DIR (default: target/vs-torch/) as w<N>-<bench>.txt. Needs
+a release build (`cargo build --release`) and a Python with torch (by default the one running
+this script). A window takes about 5 minutes on a 2-core Zen 5 and 10-15 on a 2-core Xeon.
+
+`--isa avx2` hides AVX-512 from both programs (scripts/hide-avx512.c, built here with `cc`;
+needs CPUID faulting, `cpuid_fault` in /proc/cpuinfo), so that an AVX-512 machine times the
+AVX2 + FMA kernels both sides have for the CPUs without AVX-512.
+"""
+import argparse
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+
+BENCHES = {
+    "rnn": ["bench", "rnn", "--cpu-only", "--modules", "1,2", "--threads", "1,2", "--samples", "7"],
+    "update": ["bench", "update", "--threads", "1,2", "--samples", "5"],
+    "small": ["bench", "update", "--algos", "rsac,sac", "--size", "small", "--threads", "1,2", "--samples", "5"],
+}
+
+
+def table_rows(text):
+    """The rows of the markdown tables in `text`, as lists of stripped cells, headers included."""
+    rows = []
+    for line in text.splitlines():
+        if line.startswith("|") and not line.startswith("|-"):
+            rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return rows
+
+
+def ratios(bench, text):
+    """{row name: ratio} from one benchmark's output; rows without a measured ratio are left out."""
+    out = {}
+    rows = table_rows(text)
+    if not rows:
+        return out
+    head, body = rows[0], rows[1:]
+    col = {name: i for i, name in enumerate(head)}
+    for r in body:
+        if r == head:
+            continue
+        if bench == "rnn":
+            if "ratio (f/t)" not in col or r[col["ratio (f/t)"]] == "-":
+                continue
+            f, t = r[col["ratio (f/t)"]].split("/")
+            key = f"LSTM M={r[col['M']]}, {r[col['threads']]} thr"
+            out[f"{key}: forward"] = float(f)
+            out[f"{key}: forward + BPTT"] = float(t)
+        else:
+            if "rocp / torch" not in col or r[col["rocp / torch"]] == "-":
+                continue
+            size = " (small)" if bench == "small" else ""
+            key = f"{r[col['algo']]}{size} T={r[col['T']]}, {r[col['threads']]} thr"
+            out[key] = float(r[col["rocp / torch"]])
+    return out
+
+
+def hide_avx512(out):
+    """Builds scripts/hide-avx512.c into `out`; returns the shared object's path."""
+    src = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hide-avx512.c")
+    lib = os.path.abspath(os.path.join(out, "hide-avx512.so"))
+    p = subprocess.run(["cc", "-O2", "-shared", "-fPIC", "-o", lib, src], capture_output=True, text=True)
+    if p.returncode != 0:
+        sys.exit(f"error: building {src} failed:\n{p.stderr}")
+    return lib
+
+
+def machine():
+    name = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            m = re.search(r"model name\s*:\s*(.*)", f.read())
+            name = m.group(1) if m else name
+    except OSError:
+        pass
+    l2 = ""
+    try:
+        base = "/sys/devices/system/cpu/cpu0/cache"
+        for idx in sorted(os.listdir(base)):
+            d = os.path.join(base, idx)
+            if open(os.path.join(d, "level")).read().strip() == "2":
+                l2 = ", L2 " + open(os.path.join(d, "size")).read().strip() + " per core"
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cores{l2}"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--windows", type=int, default=3)
+    ap.add_argument("--torch", default=sys.executable, help="Python with torch (default: this one)")
+    ap.add_argument("--bin", default="target/release/rocp-gpu")
+    ap.add_argument("--out", default="target/vs-torch")
+    ap.add_argument("--isa", choices=["native", "avx2"], default="native")
+    a = ap.parse_args()
+    if not os.access(a.bin, os.X_OK):
+        sys.exit(f"error: {a.bin} is not an executable: build it with `cargo build --release`")
+    if subprocess.run([a.torch, "-c", "import torch"], capture_output=True).returncode != 0:
+        sys.exit(f"error: {a.torch} cannot import torch (pip install torch numpy safetensors)")
+    os.makedirs(a.out, exist_ok=True)
+    env = dict(os.environ)
+    if a.isa == "avx2":
+        env["LD_PRELOAD"] = hide_avx512(a.out)
+        probe = "import torch; print(torch.backends.cpu.get_cpu_capability())"
+        p = subprocess.run([a.torch, "-c", probe], env=env, capture_output=True, text=True)
+        if p.returncode != 0 or p.stdout.strip() != "AVX2":
+            sys.exit(f"error: AVX-512 could not be hidden (torch sees {p.stdout.strip() or p.stderr.strip()})")
+    windows = []
+    for w in range(1, a.windows + 1):
+        start = time.strftime("%H:%M", time.gmtime())
+        got = {}
+        for name, args in BENCHES.items():
+            print(f"window {w}/{a.windows}: bench {name}", file=sys.stderr, flush=True)
+            p = subprocess.run([a.bin, *args, "--torch", a.torch], env=env, capture_output=True, text=True)
+            with open(os.path.join(a.out, f"w{w}-{name}.txt"), "w") as f:
+                f.write(p.stdout + p.stderr)
+            if p.returncode != 0:
+                sys.exit(f"error: bench {name} failed (rc {p.returncode}), see {a.out}/w{w}-{name}.txt")
+            r = ratios(name, p.stdout)
+            if not r:
+                sys.exit(f"error: bench {name} printed no measured ratio, see {a.out}/w{w}-{name}.txt")
+            got.update(r)
+        windows.append((f"{start}-{time.strftime('%H:%M', time.gmtime())}", got))
+
+    keys = list(windows[0][1])
+    isa = ", AVX-512 hidden from both (scripts/hide-avx512.c)" if a.isa == "avx2" else ""
+    print(f"Machine: {machine()}{isa}; {time.strftime('%Y-%m-%d', time.gmtime())}, windows UTC. rocp / torch:\n")
+    print("| row | " + " | ".join(f"window {i + 1} ({span})" for i, (span, _) in enumerate(windows)) + " |")
+    print("|---|" + "---|" * len(windows))
+    for k in keys:
+        vals = [g.get(k) for _, g in windows]
+        cells = ["-" if v is None else (f"**{v:.2f}**" if v > 1.0 else f"{v:.2f}") for v in vals]
+        print(f"| {k} | " + " | ".join(cells) + " |")
+
+    def worst(pred):
+        vals = [(v, k) for _, g in windows for k, v in g.items() if pred(k)]
+        return max(vals) if vals else None
+
+    goals = [
+        ("RSAC update at T=200 at most 0.8x", lambda k: k.startswith("rsac T=200"), 0.8),
+        ("LSTM forward at most 1.0x", lambda k: k.endswith(": forward"), 1.0),
+        ("no row slower than PyTorch", lambda k: True, 1.0),
+    ]
+    print()
+    for name, pred, limit in goals:
+        w = worst(pred)
+        if w is None:
+            print(f"- {name}: no such row measured")
+        else:
+            verdict = "met" if w[0] <= limit else "NOT met"
+            print(f"- {name}: {verdict} in {len(windows)} window(s); highest {w[0]:.2f} ({w[1]})")
+
+
+if __name__ == "__main__":
+    main()
