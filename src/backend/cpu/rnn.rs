@@ -240,8 +240,8 @@ impl Drop for SetOnDrop<'_> {
 /// Defines `$name` with the arguments of `$body` (an `#[inline(always)]` fn generic over `T`
 /// and `FMA`), which calls a copy of `$body` compiled for AVX-512 or AVX2+FMA when the CPU has
 /// them: the activations then run 16 or 8 lanes wide (the portable x86-64 build has SSE2 only)
-/// with their polynomials in fused multiply-adds. In f32 on AVX-512 the gate loops hand over to
-/// the kernels of `simd`; each copy rounds the activations its own way, within 3 ulp.
+/// with their polynomials in fused multiply-adds. In f32 the forward's gate loops hand over to
+/// the kernels of `simd` on both; each copy rounds the activations its own way, within 3 ulp.
 macro_rules! multiversion {
     (fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
         fn $name<T: Scalar>($($arg: $ty),*) {
@@ -437,11 +437,11 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
             };
         }
     }
-    // f32 on AVX-512: the gates of every row in one call, a narrow first-layer input projected
-    // there too (one call per row and a separate projection: the one-thread LSTM forward 1.17x
-    // as long on a 1 MiB-L2 Zen 5; session 13)
+    // f32 on AVX-512 or AVX2: the gates of every row in one call, a narrow first-layer input
+    // projected there too (one call per row and a separate projection: the one-thread LSTM
+    // forward 1.17x as long on a 1 MiB-L2 Zen 5; session 13)
     #[cfg(target_arch = "x86_64")]
-    if simd::is_f32::<T>() && simd::available() {
+    if let Some(isa) = simd::is_f32::<T>().then(simd::Isa::detect).flatten() {
         let f = simd::f32s::<T>;
         let input = match &ctx.input {
             None => simd::TaskInput::Projected { xp: &f(ctx.xp)[(md * tt + t) * b * gh + j0..], row: gh, gate: h },
@@ -455,7 +455,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
             },
         };
         let prev_len = (b - 1) * h + n;
-        // SAFETY: the CPU has AVX-512F; step t is only read, and units `units` of step t+1
+        // SAFETY: the CPU has `isa`; step t is only read, and units `units` of step t+1
         // (and of the cache's step t) are this task's alone
         unsafe {
             let (prev, c) = match s.cell {
@@ -467,6 +467,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                 Cell::Vrnn => (&[][..], None),
             };
             simd::gates_task(
+                isa,
                 s.cell,
                 b,
                 n,
@@ -969,10 +970,17 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn gates_task_matches_f64() {
-        if !simd::available() {
-            eprintln!("no AVX-512F on this CPU: gates_task is not used here");
-            return;
+        let isas: Vec<simd::Isa> = simd::Isa::all().collect();
+        if isas.is_empty() {
+            eprintln!("neither AVX-512F nor AVX2 + FMA on this CPU: gates_task is not used here");
         }
+        for isa in isas {
+            gates_task_matches_f64_on(isa);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn gates_task_matches_f64_on(isa: simd::Isa) {
         const J0: usize = 5;
         let rows = 3;
         let mut rng = rand::rngs::StdRng::seed_from_u64(11);
@@ -1012,9 +1020,10 @@ mod tests {
                     let view = |v: &mut Vec<f32>, row| simd::Rows { ptr: v[J0..].as_mut_ptr(), len: v.len() - J0, row };
                     let (cv, hv, kv) = (view(&mut c, h), view(&mut hh, h), view(&mut cache, cw * h));
                     let is_lstm = matches!(cell, Cell::Lstm);
-                    // SAFETY: AVX-512F is there; the views cover these buffers alone
+                    // SAFETY: the CPU has `isa`; the views cover these buffers alone
                     unsafe {
                         simd::gates_task(
+                            isa,
                             cell,
                             rows,
                             n,
@@ -1029,7 +1038,8 @@ mod tests {
                             with_cache.then_some(kv),
                         )
                     };
-                    let what = format!("{cell:?}, n = {n}, folded {folded}, b_ih {with_b_ih}, cache {with_cache}");
+                    let what =
+                        format!("{isa:?}: {cell:?}, n = {n}, folded {folded}, b_ih {with_b_ih}, cache {with_cache}");
                     for r in 0..rows {
                         let units = |v: &[f32], start: usize| back(&v[start + J0..start + J0 + n]);
                         // the reference: the projection as `project_row` makes it (f32: the

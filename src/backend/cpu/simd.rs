@@ -1,16 +1,18 @@
-//! Hand-vectorised f32 gate loops for CPUs with AVX-512: the recurrent forward's activations
-//! in about half the instructions of the portable loops (`rnn::lstm_units` and its siblings,
-//! which stay the reference and run everywhere else, f64 included), a step task's rows in one
-//! call (`gates_task`). Also the transposed copy that the forward's packed weights are made
-//! with (`transpose`).
+//! Hand-vectorised f32 gate loops for CPUs with AVX-512 or with AVX2 + FMA, one generic body
+//! over `Lanes` (16 or 8 lanes): the recurrent forward's activations in about half the
+//! instructions of the portable loops (`rnn::lstm_units` and its siblings, which stay the
+//! reference and run everywhere else, f64 included), a step task's rows in one call
+//! (`gates_task`). Also the transposed copy that the forward's packed weights are made with
+//! (`transpose`, AVX-512).
 //!
-//! What makes them cheaper than the auto-vectorised loops: 2ⁿ by `vscalefps` and n by
-//! `vrndscaleps` (no integer round trip), the sigmoids' division as a 14-bit reciprocal and one
-//! Newton step, tanh as one rational function (no second branch near 0). Accuracy, checked
-//! below against f64: relative error within 1.5e-7 for sigmoid and 3.1e-7 for tanh (about
-//! 2.5 ulp; the portable tanh: 1.2e-7 absolute); NaN passes. Every lane does the same
+//! What makes them cheaper than the auto-vectorised loops: one call per task (constants set up
+//! and slices checked once), and on AVX-512 2ⁿ by `vscalefps` and n by `vrndscaleps` (no
+//! integer round trip), the sigmoids' division as a 14-bit reciprocal and one Newton step;
+//! tanh as one rational function (no second branch near 0) on both. Accuracy, checked below
+//! against f64 for each ISA: relative error within 1.5e-7 for sigmoid and 3.1e-7 for tanh
+//! (about 2.5 ulp; the portable tanh: 1.2e-7 absolute); NaN passes. Every lane does the same
 //! operations, so a unit's result does not depend on where a task's block starts (the plans'
-//! bit-identity holds).
+//! bit-identity holds on each ISA; the two ISAs round differently).
 
 use std::any::TypeId;
 #[cfg(target_arch = "x86_64")]
@@ -59,91 +61,285 @@ mod x86 {
     use super::*;
     use crate::backend::Cell;
 
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn splat(x: f32) -> __m512 {
-        _mm512_set1_ps(x)
+    /// The vector operations of the gate kernels, 16 lanes wide (`Avx512`) or 8 (`Avx2`, with
+    /// FMA, for CPUs without AVX-512). Each is one instruction or a short fixed sequence,
+    /// always inlined into a kernel compiled for its ISA (`gates_task`), so that the kernels
+    /// and activations below are written once for both.
+    pub trait Lanes: Copy {
+        type V: Copy;
+        /// The lanes of a row's tail (`None` in `load` and `store`: every lane)
+        type M: Copy;
+        const N: usize;
+        /// `exp`'s input is clamped to `[EXP_LO, EXP_HI]`
+        const EXP_LO: f32;
+        const EXP_HI: f32;
+        unsafe fn splat(x: f32) -> Self::V;
+        unsafe fn zero() -> Self::V;
+        unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn mul(a: Self::V, b: Self::V) -> Self::V;
+        /// a·b + c, rounded once
+        unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        /// c − a·b, rounded once
+        unsafe fn fnmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        /// `min(a, b)`, `b` where either is NaN (so `min(bound, x)` passes a NaN x on)
+        unsafe fn min(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn div(a: Self::V, b: Self::V) -> Self::V;
+        /// to the nearest integer, ties to even
+        unsafe fn round(x: Self::V) -> Self::V;
+        /// p·2ⁿ for integral n within `exp`'s range
+        unsafe fn scale2(p: Self::V, n: Self::V) -> Self::V;
+        /// 1/d
+        unsafe fn recip(d: Self::V) -> Self::V;
+        /// the first `k` lanes, `0 < k < N`
+        unsafe fn tail(k: usize) -> Self::M;
+        /// # Safety
+        /// `p` is valid for reads of the lanes of `m`.
+        unsafe fn load(p: *const f32, m: Option<Self::M>) -> Self::V;
+        /// # Safety
+        /// `p` is valid for writes of the lanes of `m`.
+        unsafe fn store(p: *mut f32, m: Option<Self::M>, v: Self::V);
     }
 
-    /// e^u: u = n·ln2 + r (ln2 in two parts, |r| ≤ ln2/2), a degree-6 polynomial for e^r
-    /// (relative error 2e-8 before rounding), scaled by 2ⁿ. u is clamped to [-104, 88.7]
-    /// (e^88.7 is below f32::MAX); NaN passes (`vminps` returns its second operand on NaN).
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    pub fn exp(u: __m512) -> __m512 {
-        let u = _mm512_max_ps(splat(-104.0), _mm512_min_ps(splat(88.7), u));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
-            u,
-            splat(std::f32::consts::LOG2_E),
-        ));
-        let r = _mm512_fnmadd_ps(n, splat(0.693_359_4), u);
-        let r = _mm512_fnmadd_ps(n, splat(-2.121_944_4e-4), r);
-        let mut p = splat(1.394_858_1e-3);
-        for c in [8.375_129e-3, 4.166_621_7e-2, 0.166_664_15, 0.5, 1.0, 1.0] {
-            p = _mm512_fmadd_ps(p, r, splat(c));
+    /// AVX-512F: 2ⁿ by `vscalefps` and n by `vrndscaleps` (no integer round trip), the
+    /// reciprocal as a 14-bit estimate and one Newton step.
+    #[derive(Clone, Copy)]
+    pub struct Avx512;
+
+    impl Lanes for Avx512 {
+        type V = __m512;
+        type M = __mmask16;
+        const N: usize = 16;
+        // e^88.7 is below f32::MAX, and `vscalefps` makes e^-104 a subnormal
+        const EXP_LO: f32 = -104.0;
+        const EXP_HI: f32 = 88.7;
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m512 {
+            _mm512_set1_ps(x)
         }
-        _mm512_scalef_ps(p, n)
-    }
-
-    /// 1/d: `vrcp14ps` (relative error < 2⁻¹⁴) and one Newton step (error about 2⁻²⁸ before
-    /// rounding), three instructions that pipeline where a division holds the divider ~10 cycles.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    pub fn recip(d: __m512) -> __m512 {
-        let r0 = _mm512_rcp14_ps(d);
-        _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(d, r0, splat(1.0)), r0)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    pub fn sigmoid(z: __m512) -> __m512 {
-        recip(_mm512_add_ps(splat(1.0), exp(_mm512_sub_ps(_mm512_setzero_ps(), z))))
-    }
-
-    /// tanh as the odd degree-13 / even degree-6 rational function of Eigen's `ptanh_float`,
-    /// on x clamped to ±7.905 (where it reaches 1 in f32): relative error about 2.5 ulp on the
-    /// whole line, near 0 included (3.1e-7 at worst), with one division.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    pub fn tanh(x: __m512) -> __m512 {
-        let x = _mm512_max_ps(splat(-7.905_311), _mm512_min_ps(splat(7.905_311), x));
-        let x2 = _mm512_mul_ps(x, x);
-        let mut p = splat(-2.760_768_5e-16);
-        for c in [2.000_188e-13, -8.604_672e-11, 5.122_297e-8, 1.485_722_4e-5, 6.372_619_3e-4, 4.893_524_6e-3] {
-            p = _mm512_fmadd_ps(x2, p, splat(c));
+        #[inline(always)]
+        unsafe fn zero() -> __m512 {
+            _mm512_setzero_ps()
         }
-        let mut q = splat(1.198_258_4e-6);
-        for c in [1.185_347_1e-4, 2.268_434_6e-3, 4.893_525e-3] {
-            q = _mm512_fmadd_ps(x2, q, splat(c));
+        #[inline(always)]
+        unsafe fn add(a: __m512, b: __m512) -> __m512 {
+            _mm512_add_ps(a, b)
         }
-        _mm512_div_ps(_mm512_mul_ps(x, p), q)
-    }
-
-    /// Lanes `j..j+16` that exist in a row of `n`.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn lanes(j: usize, n: usize) -> __mmask16 {
-        if n - j >= 16 {
-            0xffff
-        } else {
-            (1u16 << (n - j)) - 1
+        #[inline(always)]
+        unsafe fn sub(a: __m512, b: __m512) -> __m512 {
+            _mm512_sub_ps(a, b)
         }
-    }
-
-    /// # Safety
-    /// `s` holds the lanes of `m` from `j` on.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn load(s: &[f32], j: usize, m: __mmask16) -> __m512 {
-        // a plain load for whole vectors, where a constant mask folds the branch away (the
-        // masked forms cost more: the LSTM gates with every load and store masked ran 1.15x as
-        // long in an L1-resident microbenchmark on Zen 5)
-        unsafe {
-            if m == 0xffff {
-                _mm512_loadu_ps(s.as_ptr().add(j))
-            } else {
-                _mm512_maskz_loadu_ps(m, s.as_ptr().add(j))
+        #[inline(always)]
+        unsafe fn mul(a: __m512, b: __m512) -> __m512 {
+            _mm512_mul_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
+            _mm512_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn fnmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
+            _mm512_fnmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn min(a: __m512, b: __m512) -> __m512 {
+            _mm512_min_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m512, b: __m512) -> __m512 {
+            _mm512_max_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn div(a: __m512, b: __m512) -> __m512 {
+            _mm512_div_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn round(x: __m512) -> __m512 {
+            _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x)
+        }
+        #[inline(always)]
+        unsafe fn scale2(p: __m512, n: __m512) -> __m512 {
+            _mm512_scalef_ps(p, n)
+        }
+        /// `vrcp14ps` (relative error < 2⁻¹⁴) and one Newton step (error about 2⁻²⁸ before
+        /// rounding), three instructions that pipeline where a division holds the divider ~10
+        /// cycles.
+        #[inline(always)]
+        unsafe fn recip(d: __m512) -> __m512 {
+            let r0 = _mm512_rcp14_ps(d);
+            _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(d, r0, _mm512_set1_ps(1.0)), r0)
+        }
+        #[inline(always)]
+        unsafe fn tail(k: usize) -> __mmask16 {
+            (1u16 << k) - 1
+        }
+        // plain loads and stores for whole vectors (the masked forms cost more: the LSTM gates
+        // with every load and store masked ran 1.15x as long in an L1-resident microbenchmark
+        // on Zen 5)
+        #[inline(always)]
+        unsafe fn load(p: *const f32, m: Option<__mmask16>) -> __m512 {
+            match m {
+                None => _mm512_loadu_ps(p),
+                Some(m) => _mm512_maskz_loadu_ps(m, p),
             }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, m: Option<__mmask16>, v: __m512) {
+            match m {
+                None => _mm512_storeu_ps(p, v),
+                Some(m) => _mm512_mask_storeu_ps(p, m, v),
+            }
+        }
+    }
+
+    /// AVX2 + FMA: 2ⁿ built in the exponent bits (so `exp` is clamped to the normal range), and
+    /// true divisions (a 12-bit `vrcpps` and one Newton step would leave about 1.3e-7 of
+    /// relative error in the sigmoids; a 256-bit division is cheap on these CPUs).
+    #[derive(Clone, Copy)]
+    pub struct Avx2;
+
+    impl Lanes for Avx2 {
+        type V = __m256;
+        type M = __m256i;
+        const N: usize = 8;
+        // n = round(u·log₂e) stays within [-126, 127]: 2ⁿ is a normal f32
+        const EXP_LO: f32 = -87.3;
+        const EXP_HI: f32 = 88.3;
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m256 {
+            _mm256_set1_ps(x)
+        }
+        #[inline(always)]
+        unsafe fn zero() -> __m256 {
+            _mm256_setzero_ps()
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m256, b: __m256) -> __m256 {
+            _mm256_add_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn sub(a: __m256, b: __m256) -> __m256 {
+            _mm256_sub_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn mul(a: __m256, b: __m256) -> __m256 {
+            _mm256_mul_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
+            _mm256_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn fnmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
+            _mm256_fnmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn min(a: __m256, b: __m256) -> __m256 {
+            _mm256_min_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m256, b: __m256) -> __m256 {
+            _mm256_max_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn div(a: __m256, b: __m256) -> __m256 {
+            _mm256_div_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn round(x: __m256) -> __m256 {
+            _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x)
+        }
+        #[inline(always)]
+        unsafe fn scale2(p: __m256, n: __m256) -> __m256 {
+            let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
+            _mm256_mul_ps(p, _mm256_castsi256_ps(bits))
+        }
+        #[inline(always)]
+        unsafe fn recip(d: __m256) -> __m256 {
+            _mm256_div_ps(_mm256_set1_ps(1.0), d)
+        }
+        #[inline(always)]
+        unsafe fn tail(k: usize) -> __m256i {
+            const ONES: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
+            _mm256_loadu_si256(ONES[8 - k..].as_ptr().cast())
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32, m: Option<__m256i>) -> __m256 {
+            match m {
+                None => _mm256_loadu_ps(p),
+                Some(m) => _mm256_maskload_ps(p, m),
+            }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, m: Option<__m256i>, v: __m256) {
+            match m {
+                None => _mm256_storeu_ps(p, v),
+                Some(m) => _mm256_maskstore_ps(p, m, v),
+            }
+        }
+    }
+
+    /// The activations, for either ISA.
+    mod act {
+        use super::Lanes;
+
+        /// e^u: u = n·ln2 + r (ln2 in two parts, |r| ≤ ln2/2), a degree-6 polynomial for e^r
+        /// (relative error 2e-8 before rounding), scaled by 2ⁿ. u is clamped to
+        /// `[L::EXP_LO, L::EXP_HI]`; NaN passes.
+        #[inline(always)]
+        pub unsafe fn exp<L: Lanes>(u: L::V) -> L::V {
+            let u = L::max(L::splat(L::EXP_LO), L::min(L::splat(L::EXP_HI), u));
+            let n = L::round(L::mul(u, L::splat(std::f32::consts::LOG2_E)));
+            let r = L::fnmadd(n, L::splat(0.693_359_4), u);
+            let r = L::fnmadd(n, L::splat(-2.121_944_4e-4), r);
+            let mut p = L::splat(1.394_858_1e-3);
+            for c in [8.375_129e-3, 4.166_621_7e-2, 0.166_664_15, 0.5, 1.0, 1.0] {
+                p = L::fmadd(p, r, L::splat(c));
+            }
+            L::scale2(p, n)
+        }
+
+        #[inline(always)]
+        pub unsafe fn sigmoid<L: Lanes>(z: L::V) -> L::V {
+            L::recip(L::add(L::splat(1.0), exp::<L>(L::sub(L::zero(), z))))
+        }
+
+        /// tanh as the odd degree-13 / even degree-6 rational function of Eigen's `ptanh_float`,
+        /// on x clamped to ±7.905 (where it reaches 1 in f32): relative error about 2.5 ulp on the
+        /// whole line, near 0 included (3.1e-7 at worst), with one division.
+        #[inline(always)]
+        pub unsafe fn tanh<L: Lanes>(x: L::V) -> L::V {
+            let x = L::max(L::splat(-7.905_311), L::min(L::splat(7.905_311), x));
+            let x2 = L::mul(x, x);
+            let mut p = L::splat(-2.760_768_5e-16);
+            for c in [2.000_188e-13, -8.604_672e-11, 5.122_297e-8, 1.485_722_4e-5, 6.372_619_3e-4, 4.893_524_6e-3] {
+                p = L::fmadd(x2, p, L::splat(c));
+            }
+            let mut q = L::splat(1.198_258_4e-6);
+            for c in [1.185_347_1e-4, 2.268_434_6e-3, 4.893_525e-3] {
+                q = L::fmadd(x2, q, L::splat(c));
+            }
+            L::div(L::mul(x, p), q)
+        }
+    }
+
+    /// Which gate kernel this CPU runs, if any: AVX-512F, else AVX2 + FMA.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    pub enum Isa {
+        Avx512,
+        Avx2,
+    }
+
+    impl Isa {
+        pub fn detect() -> Option<Isa> {
+            Isa::all().next()
+        }
+        /// Every kernel this CPU can run, the widest first (tests run each).
+        pub fn all() -> impl Iterator<Item = Isa> {
+            let avx512 = std::is_x86_feature_detected!("avx512f");
+            let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+            [avx512.then_some(Isa::Avx512), avx2.then_some(Isa::Avx2)].into_iter().flatten()
         }
     }
 
@@ -161,20 +357,19 @@ mod x86 {
         ///
         /// # Safety
         /// The slices hold those lanes (`gates_task` checks).
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn lanes(&self, r: usize, k: usize, j: usize, m: __mmask16) -> __m512 {
+        #[inline(always)]
+        unsafe fn lanes<L: Lanes>(&self, r: usize, k: usize, j: usize, m: Option<L::M>) -> L::V {
             unsafe {
                 match *self {
-                    TaskInput::Projected { xp, row, gate } => load(xp, r * row + k * gate + j, m),
+                    TaskInput::Projected { xp, row, gate } => L::load(xp.as_ptr().add(r * row + k * gate + j), m),
                     TaskInput::Folded { x, width, w, w_in, gate, b_ih } => {
                         let mut v = match b_ih {
-                            Some(b) => load(b, k * gate + j, m),
-                            None => _mm512_setzero_ps(),
+                            Some(b) => L::load(b.as_ptr().add(k * gate + j), m),
+                            None => L::zero(),
                         };
                         for i in 0..width {
-                            let wv = load(w, i * w_in + k * gate + j, m);
-                            v = _mm512_add_ps(v, _mm512_mul_ps(splat(*x.get_unchecked(r * width + i)), wv));
+                            let wv = L::load(w.as_ptr().add(i * w_in + k * gate + j), m);
+                            v = L::add(v, L::mul(L::splat(*x.get_unchecked(r * width + i)), wv));
                         }
                         v
                     }
@@ -207,38 +402,31 @@ mod x86 {
 
     impl Rows {
         /// # Safety
-        /// `r·row + off + 16` is within `len` where the mask `m` has lanes (`gates_task`
+        /// `r·row + off` and the lanes of `m` after it are within `len` (`gates_task`
         /// checks), and these are this task's units.
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn store(&self, r: usize, off: usize, m: __mmask16, v: __m512) {
-            unsafe {
-                let p = self.ptr.add(r * self.row + off);
-                if m == 0xffff {
-                    _mm512_storeu_ps(p, v)
-                } else {
-                    _mm512_mask_storeu_ps(p, m, v)
-                }
-            }
+        #[inline(always)]
+        unsafe fn store<L: Lanes>(&self, r: usize, off: usize, m: Option<L::M>, v: L::V) {
+            unsafe { L::store(self.ptr.add(r * self.row + off), m, v) }
         }
     }
 
-    /// A task's gates, all its batch rows in one call (`rnn::forward_task`): row r's products
-    /// `a[r·a_row + k·n + j]` (gate k, unit j), input projections (`input`), biases
-    /// `bias[k·gate + j]`, and `prev[r·h.row + j]` (LSTM: `c_prev`; GRU: `h_prev`; VRNN: not
-    /// read) → `c` (LSTM) and `h`, with the same row stride; the cached values (LSTM
-    /// i, f, g, o; GRU r, z, n and `W_hn·h + b_hn`) into `cache` (`cache.row` per batch row,
-    /// `gate` per gate) when there is one, else nowhere. The arithmetic of `rnn::project_row`
-    /// and `rnn::{lstm,gru,vrnn}_units` in their order, with this module's `sigmoid` and
-    /// `tanh`. One call per task, not per row: the ~20 constants are set up once, the slices
-    /// checked once, and a folded input's projection is never stored.
+    /// A task's gates, all its batch rows in one call (`rnn::forward_task`), with the kernel
+    /// of `isa` (which the CPU must have): row r's products `a[r·a_row + k·n + j]` (gate k,
+    /// unit j), input projections (`input`), biases `bias[k·gate + j]`, and `prev[r·h.row + j]`
+    /// (LSTM: `c_prev`; GRU: `h_prev`; VRNN: not read) → `c` (LSTM) and `h`, with the same row
+    /// stride; the cached values (LSTM i, f, g, o; GRU r, z, n and `W_hn·h + b_hn`) into
+    /// `cache` (`cache.row` per batch row, `gate` per gate) when there is one, else nowhere.
+    /// The arithmetic of `rnn::project_row` and `rnn::{lstm,gru,vrnn}_units` in their order,
+    /// with `act`'s `sigmoid` and `tanh`. One call per task, not per row: the ~20 constants
+    /// are set up once, the slices checked once, and a folded input's projection is never
+    /// stored.
     ///
     /// # Safety
-    /// The CPU has AVX-512F. `c`, `h` and `cache` are valid for writes of this task's units
+    /// The CPU has `isa`. `c`, `h` and `cache` are valid for writes of this task's units
     /// (see `Rows`) and nobody else touches those while this runs; their lengths are checked.
-    #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn gates_task(
+        isa: Isa,
         cell: Cell,
         rows: usize,
         n: usize,
@@ -266,64 +454,136 @@ mod x86 {
         if let Some(o) = cache {
             assert!(cell.cache_width() > 0 && o.len >= last(o.row) + (cell.cache_width() - 1) * gate + n);
         }
-        // SAFETY (loads and stores below): lanes of `m` from j on are within the checks above
+        #[target_feature(enable = "avx512f")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx512(
+            cell: Cell,
+            rows: usize,
+            n: usize,
+            a: &[f32],
+            a_row: usize,
+            input: &TaskInput<'_>,
+            bias: &[f32],
+            gate: usize,
+            prev: &[f32],
+            c: Option<Rows>,
+            h: Rows,
+            cache: Option<Rows>,
+        ) {
+            unsafe { gates::<Avx512>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
+        }
+        #[target_feature(enable = "avx2,fma")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx2(
+            cell: Cell,
+            rows: usize,
+            n: usize,
+            a: &[f32],
+            a_row: usize,
+            input: &TaskInput<'_>,
+            bias: &[f32],
+            gate: usize,
+            prev: &[f32],
+            c: Option<Rows>,
+            h: Rows,
+            cache: Option<Rows>,
+        ) {
+            unsafe { gates::<Avx2>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
+        }
+        // SAFETY: the caller vouches for the CPU; the shapes are checked above
         unsafe {
+            match isa {
+                Isa::Avx512 => avx512(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache),
+                Isa::Avx2 => avx2(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache),
+            }
+        }
+    }
+
+    /// `gates_task`'s body for one ISA (inlined into the entry compiled for it).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn gates<L: Lanes>(
+        cell: Cell,
+        rows: usize,
+        n: usize,
+        a: &[f32],
+        a_row: usize,
+        input: &TaskInput<'_>,
+        bias: &[f32],
+        gate: usize,
+        prev: &[f32],
+        c: Option<Rows>,
+        h: Rows,
+        cache: Option<Rows>,
+    ) {
+        let state_row = h.row;
+        use act::{sigmoid, tanh};
+        // SAFETY (loads and stores below): lanes of `m` from j on are within `gates_task`'s checks
+        unsafe {
+            // Macros, not closures: a closure here has no target features of its own (this
+            // function is only inlined into ones that have them), so its intrinsics would stay
+            // calls; and a closure called from two places was not inlined, where the
+            // whole-vector loop's `None` mask must fold into plain loads and stores.
+            macro_rules! ld {
+                ($s:expr, $i:expr, $m:expr) => {
+                    L::load($s.as_ptr().add($i), $m)
+                };
+            }
             // x + bias + a of gate k (`pre`'s order)
-            let z = |r: usize, k: usize, j: usize, m| {
-                _mm512_add_ps(
-                    _mm512_add_ps(input.lanes(r, k, j, m), load(bias, k * gate + j, m)),
-                    load(a, r * a_row + k * n + j, m),
-                )
-            };
-            // lanes j.. of row r; a macro, not a closure, so that the whole-vector loop's
-            // constant mask is folded into plain loads and stores (a closure called from two
-            // places was not inlined)
+            macro_rules! z {
+                ($r:expr, $k:expr, $j:expr, $m:expr) => {{
+                    let (r, k, j, m): (usize, usize, usize, Option<L::M>) = ($r, $k, $j, $m);
+                    L::add(
+                        L::add(input.lanes::<L>(r, k, j, m), ld!(bias, k * gate + j, m)),
+                        ld!(a, r * a_row + k * n + j, m),
+                    )
+                }};
+            }
+            // lanes j.. of row r
             macro_rules! units {
                 ($r:expr, $j:expr, $m:expr) => {{
-                    let (r, j, m): (usize, usize, __mmask16) = ($r, $j, $m);
+                    let (r, j, m): (usize, usize, Option<L::M>) = ($r, $j, $m);
                     match cell {
                         Cell::Lstm => {
                             let (i, f, gg, o) = (
-                                sigmoid(z(r, 0, j, m)),
-                                sigmoid(z(r, 1, j, m)),
-                                tanh(z(r, 2, j, m)),
-                                sigmoid(z(r, 3, j, m)),
+                                sigmoid::<L>(z!(r, 0, j, m)),
+                                sigmoid::<L>(z!(r, 1, j, m)),
+                                tanh::<L>(z!(r, 2, j, m)),
+                                sigmoid::<L>(z!(r, 3, j, m)),
                             );
-                            let cj =
-                                _mm512_add_ps(_mm512_mul_ps(f, load(prev, r * state_row + j, m)), _mm512_mul_ps(i, gg));
-                            c.unwrap_unchecked().store(r, j, m, cj);
-                            h.store(r, j, m, _mm512_mul_ps(o, tanh(cj)));
+                            let cj = L::add(L::mul(f, ld!(prev, r * state_row + j, m)), L::mul(i, gg));
+                            c.unwrap_unchecked().store::<L>(r, j, m, cj);
+                            h.store::<L>(r, j, m, L::mul(o, tanh::<L>(cj)));
                             if let Some(cc) = cache {
                                 for (k, v) in [i, f, gg, o].into_iter().enumerate() {
-                                    cc.store(r, k * gate + j, m, v);
+                                    cc.store::<L>(r, k * gate + j, m, v);
                                 }
                             }
                         }
                         Cell::Gru => {
-                            let (rg, zg) = (sigmoid(z(r, 0, j, m)), sigmoid(z(r, 1, j, m)));
-                            let rec = _mm512_add_ps(load(bias, 2 * gate + j, m), load(a, r * a_row + 2 * n + j, m));
-                            let nn = tanh(_mm512_add_ps(input.lanes(r, 2, j, m), _mm512_mul_ps(rg, rec)));
-                            let hp = load(prev, r * state_row + j, m);
-                            let hj =
-                                _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(splat(1.0), zg), nn), _mm512_mul_ps(zg, hp));
-                            h.store(r, j, m, hj);
+                            let (rg, zg) = (sigmoid::<L>(z!(r, 0, j, m)), sigmoid::<L>(z!(r, 1, j, m)));
+                            let rec = L::add(ld!(bias, 2 * gate + j, m), ld!(a, r * a_row + 2 * n + j, m));
+                            let nn = tanh::<L>(L::add(input.lanes::<L>(r, 2, j, m), L::mul(rg, rec)));
+                            let hp = ld!(prev, r * state_row + j, m);
+                            let hj = L::add(L::mul(L::sub(L::splat(1.0), zg), nn), L::mul(zg, hp));
+                            h.store::<L>(r, j, m, hj);
                             if let Some(cc) = cache {
                                 for (k, v) in [rg, zg, nn, rec].into_iter().enumerate() {
-                                    cc.store(r, k * gate + j, m, v);
+                                    cc.store::<L>(r, k * gate + j, m, v);
                                 }
                             }
                         }
-                        Cell::Vrnn => h.store(r, j, m, tanh(z(r, 0, j, m))),
+                        Cell::Vrnn => h.store::<L>(r, j, m, tanh::<L>(z!(r, 0, j, m))),
                     }
                 }};
             }
-            let whole = n - n % 16;
+            let whole = n - n % L::N;
             for r in 0..rows {
-                for j in (0..whole).step_by(16) {
-                    units!(r, j, 0xffff);
+                for j in (0..whole).step_by(L::N) {
+                    units!(r, j, None);
                 }
                 if whole < n {
-                    units!(r, whole, lanes(whole, n));
+                    units!(r, whole, Some(L::tail(n - whole)));
                 }
             }
         }
@@ -402,28 +662,38 @@ mod x86 {
     mod tests {
         use super::*;
 
-        /// Runs `f` on 16 inputs at once, returning the 16 results.
-        fn lanes16(f: unsafe fn(__m512) -> __m512, x: &[f32; 16]) -> [f32; 16] {
-            let mut out = [0f32; 16];
-            unsafe { _mm512_storeu_ps(out.as_mut_ptr(), f(_mm512_loadu_ps(x.as_ptr()))) };
+        /// Activation `which` (0: exp, 1: sigmoid, 2: tanh) of `L` on `x`, `L::N` lanes at a time.
+        ///
+        /// # Safety
+        /// The CPU has `L`'s ISA.
+        unsafe fn apply<L: Lanes>(which: usize, x: &[f32]) -> Vec<f32> {
+            let mut out = vec![0f32; x.len()];
+            for (xs, os) in x.chunks_exact(L::N).zip(out.chunks_exact_mut(L::N)) {
+                unsafe {
+                    let v = L::load(xs.as_ptr(), None);
+                    let y = match which {
+                        0 => act::exp::<L>(v),
+                        1 => act::sigmoid::<L>(v),
+                        _ => act::tanh::<L>(v),
+                    };
+                    L::store(os.as_mut_ptr(), None, y);
+                }
+            }
             out
         }
 
-        /// Worst relative error of `f` against `want` (f64) over `xs`, and the NaN check.
-        fn worst(f: unsafe fn(__m512) -> __m512, want: fn(f64) -> f64, xs: &[f32]) -> f64 {
+        /// Worst relative error of `got` against `want` (f64) over `xs`, and the NaN check.
+        fn worst(got: &[f32], want: fn(f64) -> f64, xs: &[f32]) -> f64 {
             let mut worst = 0f64;
-            for ch in xs.chunks_exact(16) {
-                let got = lanes16(f, ch.try_into().unwrap());
-                for (x, g) in ch.iter().zip(got) {
-                    let w = want(*x as f64);
-                    assert!(g.is_finite(), "f({x}) = {g}");
-                    // below 1e-30 the relative error means nothing (and sigmoid's far tail
-                    // is clamped at e^-88.7 ≈ 3e-39)
-                    if w.abs() > 1e-30 {
-                        worst = worst.max((g as f64 - w).abs() / w.abs());
-                    } else {
-                        assert!((g as f64).abs() < 1e-30, "f({x}) = {g}, want {w}");
-                    }
+            for (x, &g) in xs.iter().zip(got) {
+                let w = want(*x as f64);
+                assert!(g.is_finite(), "f({x}) = {g}");
+                // below 1e-30 the relative error means nothing (and sigmoid's far tail
+                // is clamped at e^-88.7 ≈ 3e-39)
+                if w.abs() > 1e-30 {
+                    worst = worst.max((g as f64 - w).abs() / w.abs());
+                } else {
+                    assert!((g as f64).abs() < 1e-30, "f({x}) = {g}, want {w}");
                 }
             }
             worst
@@ -480,20 +750,29 @@ mod x86 {
 
         #[test]
         fn activations_are_accurate() {
-            if !available() {
-                eprintln!("no AVX-512F on this CPU: the f32 kernels are not used here");
-                return;
-            }
             let xs = grid();
-            let sig = worst(sigmoid, |x| 1.0 / (1.0 + (-x).exp()), &xs);
-            let th = worst(tanh, f64::tanh, &xs);
             let ex: Vec<f32> = xs.iter().map(|x| x.clamp(-80.0, 80.0)).collect();
-            let e = worst(exp, f64::exp, &ex);
-            eprintln!("worst relative errors: sigmoid {sig:.2e}, tanh {th:.2e}, exp {e:.2e}");
-            assert!(sig < 2e-7 && th < 4e-7 && e < 2e-7, "sigmoid {sig:.2e}, tanh {th:.2e}, exp {e:.2e}");
-            for f in [sigmoid as unsafe fn(__m512) -> __m512, tanh, exp] {
-                let got = lanes16(f, &[f32::NAN; 16]);
-                assert!(got.iter().all(|g| g.is_nan()), "NaN must pass: {got:?}");
+            let isas: Vec<Isa> = Isa::all().collect();
+            if isas.is_empty() {
+                eprintln!("neither AVX-512F nor AVX2 + FMA on this CPU: the f32 kernels are not used here");
+            }
+            for isa in isas {
+                // SAFETY: the CPU has `isa`
+                let run = |which: usize, x: &[f32]| unsafe {
+                    match isa {
+                        Isa::Avx512 => apply::<Avx512>(which, x),
+                        Isa::Avx2 => apply::<Avx2>(which, x),
+                    }
+                };
+                let sig = worst(&run(1, &xs), |x| 1.0 / (1.0 + (-x).exp()), &xs);
+                let th = worst(&run(2, &xs), f64::tanh, &xs);
+                let e = worst(&run(0, &ex), f64::exp, &ex);
+                eprintln!("{isa:?}: worst relative errors: sigmoid {sig:.2e}, tanh {th:.2e}, exp {e:.2e}");
+                assert!(sig < 2e-7 && th < 4e-7 && e < 2e-7, "{isa:?}: sigmoid {sig:.2e}, tanh {th:.2e}, exp {e:.2e}");
+                for which in 0..3 {
+                    let got = run(which, &[f32::NAN; 16]);
+                    assert!(got.iter().all(|g| g.is_nan()), "{isa:?}: NaN must pass through {which}: {got:?}");
+                }
             }
         }
     }
