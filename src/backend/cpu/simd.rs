@@ -102,6 +102,39 @@ mod x86 {
         unsafe fn store(p: *mut f32, m: Option<Self::M>, v: Self::V);
     }
 
+    /// `Lanes`' one-instruction methods, each the intrinsic named for it.
+    macro_rules! lane_ops {
+        ($v:ty: splat = $splat:ident, zero = $zero:ident, add = $add:ident, sub = $sub:ident,
+            mul = $mul:ident, fmadd = $fmadd:ident, fnmadd = $fnmadd:ident, min = $min:ident,
+            max = $max:ident, div = $div:ident) => {
+            #[inline(always)]
+            unsafe fn splat(x: f32) -> $v {
+                $splat(x)
+            }
+            #[inline(always)]
+            unsafe fn zero() -> $v {
+                $zero()
+            }
+            lane_ops!(@2 $v: add $add, sub $sub, mul $mul, min $min, max $max, div $div);
+            #[inline(always)]
+            unsafe fn fmadd(a: $v, b: $v, c: $v) -> $v {
+                $fmadd(a, b, c)
+            }
+            #[inline(always)]
+            unsafe fn fnmadd(a: $v, b: $v, c: $v) -> $v {
+                $fnmadd(a, b, c)
+            }
+        };
+        (@2 $v:ty: $($name:ident $f:ident),*) => {
+            $(
+                #[inline(always)]
+                unsafe fn $name(a: $v, b: $v) -> $v {
+                    $f(a, b)
+                }
+            )*
+        };
+    }
+
     /// AVX-512F: 2ⁿ by `vscalefps` and n by `vrndscaleps` (no integer round trip), the
     /// reciprocal as a 14-bit estimate and one Newton step.
     #[derive(Clone, Copy)]
@@ -114,46 +147,9 @@ mod x86 {
         // e^88.7 is below f32::MAX, and `vscalefps` makes e^-104 a subnormal
         const EXP_LO: f32 = -104.0;
         const EXP_HI: f32 = 88.7;
-        #[inline(always)]
-        unsafe fn splat(x: f32) -> __m512 {
-            _mm512_set1_ps(x)
-        }
-        #[inline(always)]
-        unsafe fn zero() -> __m512 {
-            _mm512_setzero_ps()
-        }
-        #[inline(always)]
-        unsafe fn add(a: __m512, b: __m512) -> __m512 {
-            _mm512_add_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn sub(a: __m512, b: __m512) -> __m512 {
-            _mm512_sub_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn mul(a: __m512, b: __m512) -> __m512 {
-            _mm512_mul_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
-            _mm512_fmadd_ps(a, b, c)
-        }
-        #[inline(always)]
-        unsafe fn fnmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
-            _mm512_fnmadd_ps(a, b, c)
-        }
-        #[inline(always)]
-        unsafe fn min(a: __m512, b: __m512) -> __m512 {
-            _mm512_min_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn max(a: __m512, b: __m512) -> __m512 {
-            _mm512_max_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn div(a: __m512, b: __m512) -> __m512 {
-            _mm512_div_ps(a, b)
-        }
+        lane_ops!(__m512: splat = _mm512_set1_ps, zero = _mm512_setzero_ps, add = _mm512_add_ps, sub = _mm512_sub_ps,
+            mul = _mm512_mul_ps, fmadd = _mm512_fmadd_ps, fnmadd = _mm512_fnmadd_ps, min = _mm512_min_ps,
+            max = _mm512_max_ps, div = _mm512_div_ps);
         #[inline(always)]
         unsafe fn round(x: __m512) -> __m512 {
             _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x)
@@ -206,46 +202,9 @@ mod x86 {
         // n = round(u·log₂e) stays within [-126, 127]: 2ⁿ is a normal f32
         const EXP_LO: f32 = -87.3;
         const EXP_HI: f32 = 88.3;
-        #[inline(always)]
-        unsafe fn splat(x: f32) -> __m256 {
-            _mm256_set1_ps(x)
-        }
-        #[inline(always)]
-        unsafe fn zero() -> __m256 {
-            _mm256_setzero_ps()
-        }
-        #[inline(always)]
-        unsafe fn add(a: __m256, b: __m256) -> __m256 {
-            _mm256_add_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn sub(a: __m256, b: __m256) -> __m256 {
-            _mm256_sub_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn mul(a: __m256, b: __m256) -> __m256 {
-            _mm256_mul_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
-            _mm256_fmadd_ps(a, b, c)
-        }
-        #[inline(always)]
-        unsafe fn fnmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
-            _mm256_fnmadd_ps(a, b, c)
-        }
-        #[inline(always)]
-        unsafe fn min(a: __m256, b: __m256) -> __m256 {
-            _mm256_min_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn max(a: __m256, b: __m256) -> __m256 {
-            _mm256_max_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn div(a: __m256, b: __m256) -> __m256 {
-            _mm256_div_ps(a, b)
-        }
+        lane_ops!(__m256: splat = _mm256_set1_ps, zero = _mm256_setzero_ps, add = _mm256_add_ps, sub = _mm256_sub_ps,
+            mul = _mm256_mul_ps, fmadd = _mm256_fmadd_ps, fnmadd = _mm256_fnmadd_ps, min = _mm256_min_ps,
+            max = _mm256_max_ps, div = _mm256_div_ps);
         #[inline(always)]
         unsafe fn round(x: __m256) -> __m256 {
             _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x)
