@@ -5,7 +5,9 @@
 // with the AVX-512 feature bits of leaf 7 cleared. Rust's feature detection, gemm, oneDNN and
 // MKL all ask CPUID, so each picks its AVX2 kernels. Children inherit LD_PRELOAD (the setting
 // itself is reset by execve, and the constructor sets it again). glibc's own string functions
-// were chosen before this runs and may still use AVX-512, in both programs alike.
+// were chosen before this runs and may still use AVX-512, in both programs alike. A program
+// that installs its own SIGSEGV handler (rustc does) crashes at its next CPUID: preload this
+// into the processes being measured only (cargo: a `runner`, as in .ci/run).
 //
 // Build: cc -O2 -shared -fPIC -o hide-avx512.so scripts/hide-avx512.c
 #define _GNU_SOURCE
