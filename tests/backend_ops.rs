@@ -591,16 +591,13 @@ fn narrow_transposed_products_match_a_plain_loop() {
 /// AVX2 one is otherwise never taken), on the shapes it takes.
 #[test]
 fn step_products_match_gemm() {
+    use rocp_gpu::backend::scalar::StepPath;
     use rocp_gpu::backend::Scalar;
-    type Product = unsafe fn(usize, usize, usize, *const f32, usize, *const f32, *mut f32, usize);
-    let mut paths: Vec<(String, Option<rocp_gpu::backend::scalar::StepPath>, Product)> =
-        vec![("step_product".into(), None, f32::step_product as Product)];
-    for (path, run) in rocp_gpu::backend::scalar::step_product_paths() {
-        paths.push((format!("{path:?}"), Some(path), run));
-    }
-    eprintln!("paths: {:?}", paths.iter().map(|p| &p.0).collect::<Vec<_>>());
+    let mut paths: Vec<Option<StepPath>> = vec![None];
+    paths.extend(StepPath::available().map(Some));
+    eprintln!("paths: {paths:?} (None: f32::step_product, whichever it takes)");
     let mut rng = Rng::fresh("step products");
-    for (name, path, product) in &paths {
+    for &path in &paths {
         for &m in &[1usize, 4, 6, 7, 10, 13, 64] {
             for &k in &[3usize, 256, 512, 513, 1024, 1100] {
                 for &n in &[16usize, 32, 48, 64, 40, 8, 24] {
@@ -614,7 +611,10 @@ fn step_products_match_gemm() {
                     let mut want = vec![f32::NAN; m * ldc];
                     // SAFETY: the buffers hold every element the shapes and strides address.
                     unsafe {
-                        product(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc);
+                        match path {
+                            None => f32::step_product(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc),
+                            Some(path) => path.run(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc),
+                        }
                         f32::gemm_raw(
                             m,
                             k,
@@ -632,7 +632,7 @@ fn step_products_match_gemm() {
                             1,
                         );
                     }
-                    let case = format!("{name}: m {m} k {k} n {n}");
+                    let case = format!("{path:?}: m {m} k {k} n {n}");
                     for i in 0..m {
                         for j in 0..ldc {
                             let (g, w) = (got[i * ldc + j], want[i * ldc + j]);

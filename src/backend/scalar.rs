@@ -61,9 +61,9 @@ pub trait Scalar:
     }
     /// A recurrent step's product: `C[i·ldc + j] = Σ_l A[i·lda + l]·P[l·n + j]` for `i < m`,
     /// `j < n`, `l < k`, with `P` a packed `[k][n]` panel (`n ≤ 64`). The same arithmetic as
-    /// `gemm_raw` (bit for bit); f32 on AVX-512 calls gemm's microkernels directly, which spares
-    /// the crate's per-call dispatch, planning and allocations (the steps make ~50 000 of these
-    /// calls per RSAC update; 5 % off the products, session 10).
+    /// `gemm_raw` (bit for bit); f32 on AVX-512 or AVX2 calls gemm's microkernels directly,
+    /// which spares the crate's per-call dispatch, planning and allocations (the steps make
+    /// ~50 000 of these calls per RSAC update; 5 % off the products, session 10).
     ///
     /// # Safety
     /// As `gemm_raw`: every addressed element exists, C overlaps neither A nor P.
@@ -252,54 +252,82 @@ unsafe fn step_product_f32(
     c: *mut f32,
     ldc: usize,
 ) {
-    for (path, run) in step_product_paths() {
+    for path in StepPath::available() {
         if path.takes(m, k, n) {
-            return run(m, k, n, a, lda, p, c, ldc);
+            return path.run(m, k, n, a, lda, p, c, ldc);
         }
     }
     step_product_gemm(m, k, n, a, lda, p, c, ldc)
 }
 
-/// A way `step_product_f32` can run on this CPU, and the shapes it takes.
+/// A way `step_product_f32` can run: gemm's microkernels of one ISA, called directly.
 #[doc(hidden)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StepPath {
+    /// 4 vectors of 16 units: one call per batch-row group covers all `n ≤ 64` units
     Avx512,
+    /// AVX2 + FMA, 2 vectors of 8: 16 units a call (through `gemm_raw`, with its per-call
+    /// planning: a layer step's products 1.1-1.15x as long, the one-thread forward + BPTT
+    /// 1.02-1.09x; session 14, on Zen 5 with AVX-512 hidden)
     Fma,
 }
 
 impl StepPath {
-    /// `gemm` takes other paths for one row (a matrix-vector product) and for k ≤ 2.
-    pub fn takes(self, m: usize, k: usize, n: usize) -> bool {
-        let lanes = match self {
+    /// The paths this CPU has, first choice first (none off x86-64). Tests run each against
+    /// `gemm_raw`: on an AVX-512 machine both, where the AVX2 one is otherwise only taken for
+    /// panels of 8, 24 or 40 units.
+    pub fn available() -> impl Iterator<Item = StepPath> {
+        #[cfg(target_arch = "x86_64")]
+        let has = [
+            std::is_x86_feature_detected!("avx512f"),
+            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+        ];
+        #[cfg(not(target_arch = "x86_64"))]
+        let has = [false, false];
+        [StepPath::Avx512, StepPath::Fma].into_iter().zip(has).filter_map(|(p, h)| h.then_some(p))
+    }
+
+    fn lanes(self) -> usize {
+        match self {
             StepPath::Avx512 => 16,
             StepPath::Fma => 8,
-        };
+        }
+    }
+
+    /// `gemm` takes other paths for one row (a matrix-vector product) and for k ≤ 2.
+    pub fn takes(self, m: usize, k: usize, n: usize) -> bool {
+        let lanes = self.lanes();
         (2..=64).contains(&m) && n.is_multiple_of(lanes) && (lanes..=64).contains(&n) && k > 2
     }
-}
 
-/// `step_product_f32`'s microkernel paths this CPU has, first choice first, for tests that run
-/// each of them against `gemm_raw` (on an AVX-512 machine both: the AVX2 one is otherwise only
-/// taken on CPUs without AVX-512). None off x86-64.
-#[doc(hidden)]
-#[allow(clippy::type_complexity)]
-pub fn step_product_paths(
-) -> impl Iterator<Item = (StepPath, unsafe fn(usize, usize, usize, *const f32, usize, *const f32, *mut f32, usize))> {
-    #[cfg(target_arch = "x86_64")]
-    let (avx512, fma) = (
-        std::is_x86_feature_detected!("avx512f"),
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-    );
-    #[cfg(target_arch = "x86_64")]
-    let paths = [
-        avx512.then_some((StepPath::Avx512, step_product_avx512 as unsafe fn(_, _, _, _, _, _, _, _))),
-        fma.then_some((StepPath::Fma, step_product_fma as unsafe fn(_, _, _, _, _, _, _, _))),
-    ];
-    #[cfg(not(target_arch = "x86_64"))]
-    let paths: [Option<(StepPath, unsafe fn(usize, usize, usize, *const f32, usize, *const f32, *mut f32, usize))>;
-        0] = [];
-    paths.into_iter().flatten()
+    /// `Scalar::step_product` on this path.
+    ///
+    /// # Safety
+    /// As `Scalar::step_product`. Panics unless the CPU has the path (`available`) and the path
+    /// `takes` the shape.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn run(
+        self,
+        m: usize,
+        k: usize,
+        n: usize,
+        a: *const f32,
+        lda: usize,
+        p: *const f32,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        assert!(self.takes(m, k, n) && StepPath::available().any(|q| q == self), "{self:?} for {m}x{k}x{n}");
+        #[cfg(target_arch = "x86_64")]
+        match self {
+            StepPath::Avx512 => {
+                step_product_ukr(&gemm_f32::microkernel::avx512f::f32::UKR, 16, m, k, n, a, lda, p, c, ldc)
+            }
+            StepPath::Fma => step_product_ukr(&gemm_f32::microkernel::fma::f32::UKR, 8, m, k, n, a, lda, p, c, ldc),
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (a, lda, p, c, ldc);
+    }
 }
 
 /// gemm's microkernels, `[vectors − 1][batch rows − 1]` (gemm-common's `MicroKernelFn`).
@@ -382,44 +410,6 @@ unsafe fn step_product_ukr<const V: usize>(
         }
         depth += kb;
     }
-}
-
-/// AVX-512: one call per batch-row group covers all `n ≤ 64` units (4 vectors of 16).
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn step_product_avx512(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: *const f32,
-    lda: usize,
-    p: *const f32,
-    c: *mut f32,
-    ldc: usize,
-) {
-    assert!(StepPath::Avx512.takes(m, k, n) && std::is_x86_feature_detected!("avx512f"));
-    step_product_ukr(&gemm_f32::microkernel::avx512f::f32::UKR, 16, m, k, n, a, lda, p, c, ldc)
-}
-
-/// AVX2 + FMA: gemm's kernels there are at most 2 vectors of 8 units wide, so 16 units a call
-/// (through `gemm_raw`, with its per-call planning: a layer step's products 1.1-1.15x as long,
-/// the one-thread forward + BPTT 1.02-1.09x; session 14, on Zen 5 with AVX-512 hidden).
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn step_product_fma(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: *const f32,
-    lda: usize,
-    p: *const f32,
-    c: *mut f32,
-    ldc: usize,
-) {
-    assert!(
-        StepPath::Fma.takes(m, k, n) && std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    );
-    step_product_ukr(&gemm_f32::microkernel::fma::f32::UKR, 8, m, k, n, a, lda, p, c, ldc)
 }
 
 #[inline(always)]

@@ -8,7 +8,7 @@
 
 mod losses;
 mod rnn;
-// the f32 AVX-512 gate loops (unused on other architectures)
+// the f32 AVX-512 and AVX2 gate loops (unused on other architectures)
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 mod simd;
 

@@ -3,10 +3,10 @@
 //!
 //! Each step is cut into tasks of (module, block of hidden units): a task does the recurrent
 //! product of its units with the GEMM, then their gate math as plain loops over units, in the
-//! same order as the shader (in f32 on AVX-512: the same loops hand-vectorised, `simd`). With
-//! several threads, each has the same share of every step's tasks (its weights stay in its
-//! cache) and takes over the others' when they are late; a step starts when the previous one's
-//! tasks are all done. Tasks write disjoint units, and nothing a task writes is read by another
+//! same order as the shader (the forward's in f32 on AVX-512 or AVX2: the same loops
+//! hand-vectorised, `simd`). With several threads, each has the same share of every step's
+//! tasks (its weights stay in its cache) and takes over the others' when they are late; a step
+//! starts when the previous one's tasks are all done. Tasks write disjoint units, and nothing a task writes is read by another
 //! task of the same step: that is what makes the shared buffers below sound.
 //!
 //! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh, the backward product `da·W_hh`
@@ -890,8 +890,9 @@ mod tests {
         assert!(got[n..].iter().all(|&g| g == POISON), "{what}: written past its {n} units");
     }
 
-    /// The portable gate loops in f32 (what CPUs without AVX-512 run) against f64 on the same
-    /// inputs, row lengths around the 16 lanes included.
+    /// The portable gate loops in f32 (what the forward runs on CPUs with neither AVX-512 nor
+    /// AVX2, and the backward everywhere) against f64 on the same inputs, row lengths around
+    /// the 16 lanes included.
     #[test]
     fn f32_gate_loops_match_f64() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
