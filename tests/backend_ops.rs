@@ -114,8 +114,11 @@ fn gemm_matches_f64_reference() {
                 bias,
                 seed: rng.next_u64(),
             };
-            // f32 accumulation over k ≤ 257 terms of unit-scale products.
-            parity!(format!("gemm {c:?}"), 2e-6 * (k as f64).sqrt().max(1.0), gpus, gemm_case, c);
+            // f32 accumulation over k ≤ 257 terms of unit-scale products; element-wise against
+            // max(|want|, 1), since m = n = 1 leaves a single output, and a norm-wise relative
+            // error of one near-zero output (tanh of a cancelling sum) measures the rounding of
+            // its terms (seed 1797721020720789915: 1.25e-5 for an error of 7e-8 at 0.0058).
+            parity!(abs format!("gemm {c:?}"), 2e-6 * (k as f64).sqrt().max(1.0), gpus, gemm_case, c);
             cases += 1;
         }
     }
