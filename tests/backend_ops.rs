@@ -171,6 +171,80 @@ fn gemm_matches_f64_reference() {
     assert_eq!(cases, 47);
 }
 
+/// `gemm_case`'s product by a plain triple loop in f64, from the same random draws.
+fn gemm_naive(c: GemmCase) -> Vec<f64> {
+    assert!(c.bias.is_none() && c.g.act == Act::Identity, "gemm_naive: plain products only");
+    let mut rng = Rng::seeded(c.seed);
+    let (ma, mb) = (if c.shared_a { 1 } else { c.modules }, if c.shared_b { 1 } else { c.modules });
+    let a = rng.vec(ma * c.m * c.k);
+    let bn = mb * c.k * c.n;
+    let b_buf = rng.vec(bn + 2 * c.pad);
+    let b = &b_buf[c.pad..c.pad + bn];
+    let mut out = if c.g.accumulate { rng.vec(c.modules * c.m * c.n) } else { vec![0.0; c.modules * c.m * c.n] };
+    for md in 0..c.modules {
+        let (a, b) = (&a[(md % ma) * c.m * c.k..], &b[(md % mb) * c.k * c.n..]);
+        for i in 0..c.m {
+            for j in 0..c.n {
+                let mut s = 0.0;
+                for l in 0..c.k {
+                    let av = if c.g.trans_a { a[l * c.m + i] } else { a[i * c.k + l] };
+                    let bv = if c.g.trans_b { b[j * c.k + l] } else { b[l * c.n + j] };
+                    s += av * bv;
+                }
+                out[(md * c.m + i) * c.n + j] += s;
+            }
+        }
+    }
+    out
+}
+
+/// The CPU backend's own routes for weight gradients `op(A)·B` with A stored transposed
+/// (`dxpᵀ·x`): `narrow_tn` (n ≤ 8), the transposed product of a wide `dxp` (m > n, m ≥ 256,
+/// n ≥ 64) and the `gemm` crate beside them, at both precisions, with and without accumulation,
+/// one and two modules, one and two threads. Against a plain triple loop: the f64 backend takes
+/// the same routes, so `gemm_matches_f64_reference` alone would not see a mistake in them.
+#[test]
+fn weight_gradient_products_match_naive() {
+    let mut rng = Rng::fresh("weight gradients");
+    let shapes = [
+        (1usize, 320usize, 72usize, 150usize),
+        (2, 256, 64, 70),
+        (2, 300, 255, 65),
+        (1, 1024, 256, 70),
+        (2, 1024, 256, 66),
+        (1, 1024, 3, 90),
+        (1, 256, 32, 80),
+    ];
+    // (1024 x 256 x 70 is big enough for the pool to split it; two of them go to one thread each)
+    let pool2 = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    for &(modules, m, n, k) in &shapes {
+        for accumulate in [false, true] {
+            for trans_b in [false, true] {
+                let g = Gemm { trans_a: true, trans_b, act: Act::Identity, accumulate };
+                let c = GemmCase {
+                    modules,
+                    shared_a: false,
+                    shared_b: modules > 1 && trans_b,
+                    m,
+                    k,
+                    n,
+                    g,
+                    bias: None,
+                    pad: 3,
+                    seed: rng.next_u64(),
+                };
+                let want = gemm_naive(c);
+                let f64_cpu = gemm_case(&CpuBackend::<f64>::new(), c).remove(0);
+                assert_close(&format!("{c:?} [cpu f64]"), &f64_cpu, &want, 1e-13);
+                let f32_cpu = gemm_case(&CpuBackend::<f32>::new(), c).remove(0);
+                assert_close(&format!("{c:?} [cpu f32]"), &f32_cpu, &want, 2e-6 * (k as f64).sqrt());
+                let two = pool2.install(|| gemm_case(&CpuBackend::<f32>::new(), c).remove(0));
+                assert_close(&format!("{c:?} [cpu f32, 2 threads]"), &two, &want, 2e-6 * (k as f64).sqrt());
+            }
+        }
+    }
+}
+
 fn unary_case<B: Backend>(be: &B, op: Unary, n: usize, seed: u64) -> Vec<Vec<f64>> {
     let mut rng = Rng::seeded(seed);
     let x: Vec<f64> = rng.vec(n).into_iter().map(|v| 4.0 * v).collect();

@@ -406,6 +406,8 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 }
             } else if n <= NARROW_TN && m >= 64 && geo.a_strides[0] == 1 && k >= 64 {
                 narrow_tn(m, n, k, &ad[ao..], geo.a_strides[1], &bd[bo..], geo.b_strides, g.accumulate, c);
+            } else if wide_tn(m, n, geo.a_strides) && k >= 64 {
+                wide_tn_by_transpose(m, n, k, &ad[ao..], geo.a_strides[1], &bd[bo..], geo.b_strides, g.accumulate, c);
             } else {
                 // SAFETY: the geometry check bounds every index by the tensors' shapes, and the
                 // output slice is borrowed mutably and disjoint from the inputs (no_alias).
@@ -862,6 +864,80 @@ fn narrow_tn<T: Scalar>(
             *o = if accumulate { *o + v } else { v };
         }
     }
+}
+
+/// Whether `op(A)·B` (A stored transposed) is a weight gradient `dxpᵀ·x` with `dxp` (`[k, m]`)
+/// wider than `x`, that `wide_tn_by_transpose` computes faster: m > n, m ≥ 256 and n ≥ 64.
+/// (Zen 5, AVX2: n = 32 was 1.1-1.5x slower that way, n = 64 up to 1.3x faster.)
+fn wide_tn(m: usize, n: usize, a_strides: [usize; 3]) -> bool {
+    a_strides[0] == 1 && m > n && m >= 256 && n >= 64
+}
+
+thread_local! {
+    /// `wide_tn_by_transpose`'s product, kept between calls (taken while in use, so a call
+    /// nested on this thread by rayon's work stealing allocates its own).
+    static WIDE_TN: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `c = (c +) op(A)·B` for `op(A)` `[m, k]` stored as rows of `m` (`a[l·a_row + i]`, the BPTT's
+/// `dxp`, 4H wide) and `B` narrower (`x` or `h`, `n < m`): computed as `cᵀ = Bᵀ·op(A)ᵀ` into a
+/// scratch and added back transposed. The `gemm` crate (it transposes a row-major output
+/// itself) then reads the wide `dxp` in whole cache lines when it packs it: computed directly,
+/// it gathers panels a few columns wide from rows 4 KiB apart, which share L1 sets. The LSTM's
+/// `dW_hh` (1024 x 256, summed over 2010 rows) ran 1.10-1.17x as fast this way on a Zen 5 with
+/// AVX2 and 1.13x with AVX-512, the transposed add included.
+#[allow(clippy::too_many_arguments)]
+fn wide_tn_by_transpose<T: Scalar>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    a_row: usize,
+    b: &[T],
+    b_strides: [usize; 3],
+    accumulate: bool,
+    c: &mut [T],
+) {
+    let words = (m * n * std::mem::size_of::<T>()).div_ceil(8);
+    let mut buf = WIDE_TN.with(|s| s.take());
+    if buf.len() < words {
+        buf = vec![0.0; words];
+    }
+    let s: &mut [T] = &mut bytemuck::cast_slice_mut(&mut buf[..words])[..m * n];
+    // SAFETY: sᵀ[j, i] = Σ_l B[l, j]·A[l, i] reads a[l·a_row + i] (l < k, i < m) and
+    // b[l·b0 + j·b1] (j < n), the same elements the direct product reads; `s` is m·n long.
+    unsafe {
+        T::gemm_raw(
+            n,
+            k,
+            m,
+            T::ONE,
+            b.as_ptr(),
+            b_strides[1] as isize,
+            b_strides[0] as isize,
+            a.as_ptr(),
+            a_row as isize,
+            1,
+            T::ZERO,
+            s.as_mut_ptr(),
+            m as isize,
+            1,
+        );
+    }
+    // c[i, j] (+)= s[j, i], in 16 x 16 tiles
+    const TILE: usize = 16;
+    for i0 in (0..m).step_by(TILE) {
+        for j0 in (0..n).step_by(TILE) {
+            for i in i0..(i0 + TILE).min(m) {
+                let row = &mut c[i * n..][..n];
+                for j in j0..(j0 + TILE).min(n) {
+                    let v = s[j * m + i];
+                    row[j] = if accumulate { row[j] + v } else { v };
+                }
+            }
+        }
+    }
+    WIDE_TN.with(|w| w.replace(buf));
 }
 
 /// Threads the `gemm` crate may use for large products (rayon's pool: `RAYON_NUM_THREADS`, else
