@@ -200,22 +200,24 @@ fn gemm_naive(c: GemmCase) -> Vec<f64> {
 
 /// The CPU backend's own routes for weight gradients `op(A)·B` with A stored transposed
 /// (`dxpᵀ·x`): `narrow_tn` (n ≤ 8), the transposed product of a wide `dxp` (m > n, m ≥ 256,
-/// n ≥ 64) and the `gemm` crate beside them, at both precisions, with and without accumulation,
-/// one and two modules, one and two threads. Against a plain triple loop: the f64 backend takes
-/// the same routes, so `gemm_matches_f64_reference` alone would not see a mistake in them.
+/// n ≥ 64, k ≥ 1000) and the `gemm` crate beside them, at both precisions, with and without
+/// accumulation, one and two modules, one and two threads. Against a plain triple loop: the f64
+/// backend takes the same routes, so `gemm_matches_f64_reference` alone would not see a mistake
+/// in them.
 #[test]
 fn weight_gradient_products_match_naive() {
     let mut rng = Rng::fresh("weight gradients");
+    // (modules, m, n, k). On two threads: 320 x 72 and 640 x 160 are split over the pool, the
+    // two 288 x 128 modules go to one thread each, the two 256 x 64 run one after the other.
     let shapes = [
-        (1usize, 320usize, 72usize, 150usize),
-        (2, 256, 64, 70),
-        (2, 300, 255, 65),
+        (1usize, 320usize, 72usize, 1000usize),
+        (2, 256, 64, 1001),
+        (1, 640, 160, 1000),
+        (2, 288, 128, 1003),
         (1, 1024, 256, 70),
-        (2, 1024, 256, 66),
         (1, 1024, 3, 90),
-        (1, 256, 32, 80),
+        (1, 256, 32, 1000),
     ];
-    // (1024 x 256 x 70 is big enough for the pool to split it; two of them go to one thread each)
     let pool2 = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     for &(modules, m, n, k) in &shapes {
         for accumulate in [false, true] {

@@ -180,11 +180,8 @@ macro_rules! impl_scalar {
                 csc: isize,
             ) {
                 // gemm computes dst = alpha·dst + beta·lhs·rhs (column stride first).
-                let par = if gemm_threaded(m, n, k) && !SERIAL.get() {
-                    gemm::Parallelism::Rayon(0)
-                } else {
-                    gemm::Parallelism::None
-                };
+                let par =
+                    if products_threaded(m, n, k) { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
                 let read_dst = beta != 0.0;
                 gemm::gemm(
                     m, n, k, c, csc, rsc, read_dst, a, csa, rsa, b, csb, rsb, beta, alpha, false, false, false, par,
@@ -206,6 +203,12 @@ pub fn serial_products<R>(f: impl FnOnce() -> R) -> R {
     let r = f();
     SERIAL.set(was);
     r
+}
+
+/// Whether `gemm_raw` splits an m x n x k product over the pool's threads (`gemm_threaded`,
+/// outside `serial_products`).
+pub fn products_threaded(m: usize, n: usize, k: usize) -> bool {
+    gemm_threaded(m, n, k) && !SERIAL.get()
 }
 
 /// Whether one product runs on the pool's threads: from 64 rows and 16M multiply-adds (about

@@ -406,7 +406,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 }
             } else if n <= NARROW_TN && m >= 64 && geo.a_strides[0] == 1 && k >= 64 {
                 narrow_tn(m, n, k, &ad[ao..], geo.a_strides[1], &bd[bo..], geo.b_strides, g.accumulate, c);
-            } else if wide_tn(m, n, geo.a_strides) && k >= 64 {
+            } else if wide_tn(m, n, k, geo.a_strides) {
                 wide_tn_by_transpose(m, n, k, &ad[ao..], geo.a_strides[1], &bd[bo..], geo.b_strides, g.accumulate, c);
             } else {
                 // SAFETY: the geometry check bounds every index by the tensors' shapes, and the
@@ -867,10 +867,12 @@ fn narrow_tn<T: Scalar>(
 }
 
 /// Whether `op(A)·B` (A stored transposed) is a weight gradient `dxpᵀ·x` with `dxp` (`[k, m]`)
-/// wider than `x`, that `wide_tn_by_transpose` computes faster: m > n, m ≥ 256 and n ≥ 64.
-/// (Zen 5, AVX2: n = 32 was 1.1-1.5x slower that way, n = 64 up to 1.3x faster.)
-fn wide_tn(m: usize, n: usize, a_strides: [usize; 3]) -> bool {
-    a_strides[0] == 1 && m > n && m >= 256 && n >= 64
+/// wider than `x`, that `wide_tn_by_transpose` computes faster: m > n, m ≥ 256, n ≥ 64, and
+/// summed over at least 1000 rows, so that the product's gain (about a tenth) pays for the
+/// transposed add. (Zen 5, AVX2: n = 32 was 1.1-1.5x slower that way, n = 64 up to 1.3x
+/// faster; an RSAC update at T = 50, k = 510, 1.00-1.02x as long, at T = 200 0.97-0.99x.)
+fn wide_tn(m: usize, n: usize, k: usize, a_strides: [usize; 3]) -> bool {
+    a_strides[0] == 1 && m > n && m >= 256 && n >= 64 && k >= 1000
 }
 
 thread_local! {
@@ -883,9 +885,10 @@ thread_local! {
 /// `dxp`, 4H wide) and `B` narrower (`x` or `h`, `n < m`): computed as `cᵀ = Bᵀ·op(A)ᵀ` into a
 /// scratch and added back transposed. The `gemm` crate (it transposes a row-major output
 /// itself) then reads the wide `dxp` in whole cache lines when it packs it: computed directly,
-/// it gathers panels a few columns wide from rows 4 KiB apart, which share L1 sets. The LSTM's
-/// `dW_hh` (1024 x 256, summed over 2010 rows) ran 1.10-1.17x as fast this way on a Zen 5 with
-/// AVX2 and 1.13x with AVX-512, the transposed add included.
+/// it gathers panels a few columns wide from rows 4 KiB apart, which share L1 sets. On a Zen 5,
+/// the LSTM's `dW_hh` (1024 x 256, summed over 2010 rows) alone: 1.10-1.17x as fast with AVX2,
+/// 1.13x with AVX-512; inside an RSAC update, where `dxp` is no longer in cache, 57-64 -> 81-89
+/// GFLOP/s (AVX2, a slow minute of the VM). The whole update: 0.96-1.00x as long.
 #[allow(clippy::too_many_arguments)]
 fn wide_tn_by_transpose<T: Scalar>(
     m: usize,
@@ -924,18 +927,25 @@ fn wide_tn_by_transpose<T: Scalar>(
             1,
         );
     }
-    // c[i, j] (+)= s[j, i], in 16 x 16 tiles
-    const TILE: usize = 16;
-    for i0 in (0..m).step_by(TILE) {
-        for j0 in (0..n).step_by(TILE) {
-            for i in i0..(i0 + TILE).min(m) {
-                let row = &mut c[i * n..][..n];
-                for j in j0..(j0 + TILE).min(n) {
-                    let v = s[j * m + i];
-                    row[j] = if accumulate { row[j] + v } else { v };
-                }
+    // c[i, j] (+)= s[j, i], 32 rows of c at a time, each read along the rows of s (for an
+    // LSTM they are 4 KiB apart: read down its columns instead, the add took 2x as long). On
+    // the pool's threads when the product was: with the add serial, a two-thread AVX-512 RSAC
+    // update took 1.00-1.03x as long as without this route, 0.95-0.97x with it split.
+    const ROWS: usize = 32;
+    let s = &*s;
+    let add = |i0: usize, rows: &mut [T]| {
+        for j in 0..n {
+            let sj = &s[j * m + i0..][..rows.len() / n];
+            for (r, &v) in sj.iter().enumerate() {
+                let o = &mut rows[r * n + j];
+                *o = if accumulate { *o + v } else { v };
             }
         }
+    };
+    if super::scalar::products_threaded(n, m, k) {
+        c[..m * n].par_chunks_mut(ROWS * n).enumerate().for_each(|(b, rows)| add(b * ROWS, rows));
+    } else {
+        c[..m * n].chunks_mut(ROWS * n).enumerate().for_each(|(b, rows)| add(b * ROWS, rows));
     }
     WIDE_TN.with(|w| w.replace(buf));
 }
