@@ -199,8 +199,8 @@ fn gemm_naive(c: GemmCase) -> Vec<f64> {
 }
 
 /// The CPU backend's own routes for weight gradients `op(A)·B` with A stored transposed
-/// (`dxpᵀ·x`): `narrow_tn` (n ≤ 8), the transposed product of a wide `dxp` (m > n, m ≥ 256,
-/// n ≥ 64, k ≥ 1000) and the `gemm` crate beside them, at both precisions, with and without
+/// (`dxpᵀ·x`, `WeightGradient`): the narrow one (n ≤ 8), the transposed product of a wide `dxp`
+/// (m > n, m ≥ 256, n ≥ 64, k ≥ 1000) and the `gemm` crate beside them, at both precisions, with and without
 /// accumulation, one and two modules, one and two threads. Against a plain triple loop: the f64
 /// backend takes the same routes, so `gemm_matches_f64_reference` alone would not see a mistake
 /// in them.

@@ -404,10 +404,8 @@ impl<T: Scalar> Backend for CpuBackend<T> {
                 if !g.accumulate {
                     c.fill(T::ZERO);
                 }
-            } else if n <= NARROW_TN && m >= 64 && geo.a_strides[0] == 1 && k >= 64 {
-                narrow_tn(m, n, k, &ad[ao..], geo.a_strides[1], &bd[bo..], geo.b_strides, g.accumulate, c);
-            } else if wide_tn(m, n, k, geo.a_strides) {
-                wide_tn_by_transpose(m, n, k, &ad[ao..], geo.a_strides[1], &bd[bo..], geo.b_strides, g.accumulate, c);
+            } else if let Some(wg) = WeightGradient::route(&geo, &ad[ao..], &bd[bo..], g.accumulate) {
+                wg.run(c);
             } else {
                 // SAFETY: the geometry check bounds every index by the tensors' shapes, and the
                 // output slice is borrowed mutably and disjoint from the inputs (no_alias).
@@ -828,126 +826,146 @@ impl<T: Scalar> Backend for CpuBackend<T> {
     }
 }
 
-/// Widest output of a product `op(A)·B` with `op(A)` stored transposed (`Aᵀ` row-major, as in
-/// a weight gradient `dxpᵀ·x`) that `narrow_tn` computes instead of the `gemm` crate.
-const NARROW_TN: usize = 8;
-
-/// `c = (c +) op(A)·B` for `op(A)` `[m, k]` stored as rows of `m` (`a[l·a_row + i]`) and a
-/// narrow `n`: one pass down the rows of A, each row scaled into `n` accumulator rows that stay
-/// in L1. The first layer's `dW_ih += dxpᵀ·x` (1024 x 3, summed over 2010 rows) took the `gemm`
-/// crate 1.8 ms, about 7 GFLOP/s; this is one read of `dxp`.
-#[allow(clippy::too_many_arguments)]
-fn narrow_tn<T: Scalar>(
+/// A weight gradient `c (+)= op(A)·B` (`dxpᵀ·x`), `op(A)` `[m, k]` stored transposed as rows
+/// of `m` (`a[l·a_row + i]`), at a shape where one of the CPU backend's own routes beats the
+/// `gemm` crate called directly.
+struct WeightGradient<'a, T> {
     m: usize,
     n: usize,
     k: usize,
-    a: &[T],
+    a: &'a [T],
     a_row: usize,
-    b: &[T],
+    b: &'a [T],
     b_strides: [usize; 3],
     accumulate: bool,
-    c: &mut [T],
-) {
-    let mut acc = vec![T::ZERO; n * m];
-    for l in 0..k {
-        let arow = &a[l * a_row..][..m];
-        for (j, accj) in acc.chunks_exact_mut(m).enumerate() {
-            let blj = b[l * b_strides[0] + j * b_strides[1]];
-            for (s, &v) in accj.iter_mut().zip(arow) {
-                *s += v * blj;
-            }
-        }
-    }
-    for (i, row) in c.chunks_exact_mut(n).enumerate() {
-        for (j, o) in row.iter_mut().enumerate() {
-            let v = acc[j * m + i];
-            *o = if accumulate { *o + v } else { v };
-        }
-    }
+    route: Route,
 }
 
-/// Whether `op(A)·B` (A stored transposed) is a weight gradient `dxpᵀ·x` with `dxp` (`[k, m]`)
-/// wider than `x`, that `wide_tn_by_transpose` computes faster: m > n, m ≥ 256, n ≥ 64, and
-/// summed over at least 1000 rows, so that the product's gain (about a tenth) pays for the
-/// transposed add. (Zen 5, AVX2: n = 32 was 1.1-1.5x slower that way, n = 64 up to 1.3x
-/// faster; an RSAC update at T = 50, k = 510, 1.00-1.02x as long, at T = 200 0.97-0.99x.)
-fn wide_tn(m: usize, n: usize, k: usize, a_strides: [usize; 3]) -> bool {
-    a_strides[0] == 1 && m > n && m >= 256 && n >= 64 && k >= 1000
+#[derive(Clone, Copy)]
+enum Route {
+    /// n ≤ `NARROW_TN`, m ≥ 64, k ≥ 64: `WeightGradient::narrow`.
+    Narrow,
+    /// m > n, m ≥ 256, n ≥ 64, k ≥ 1000: `WeightGradient::transposed`. (Zen 5, AVX2: n = 32
+    /// was 1.1-1.5x slower that way, n = 64 up to 1.3x faster; an RSAC update at T = 50,
+    /// k = 510, where the transposed add eats the product's gain of about a tenth, 1.00-1.02x
+    /// as long, at T = 200 0.96-1.00x.)
+    Transposed,
 }
+
+/// Widest output `WeightGradient::narrow` computes.
+const NARROW_TN: usize = 8;
 
 thread_local! {
-    /// `wide_tn_by_transpose`'s product, kept between calls (taken while in use, so a call
-    /// nested on this thread by rayon's work stealing allocates its own).
+    /// `WeightGradient::transposed`'s product, kept between calls (taken while in use, so a
+    /// call nested on this thread by rayon's work stealing allocates its own).
     static WIDE_TN: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// `c = (c +) op(A)·B` for `op(A)` `[m, k]` stored as rows of `m` (`a[l·a_row + i]`, the BPTT's
-/// `dxp`, 4H wide) and `B` narrower (`x` or `h`, `n < m`): computed as `cᵀ = Bᵀ·op(A)ᵀ` into a
-/// scratch and added back transposed. The `gemm` crate (it transposes a row-major output
-/// itself) then reads the wide `dxp` in whole cache lines when it packs it: computed directly,
-/// it gathers panels a few columns wide from rows 4 KiB apart, which share L1 sets. On a Zen 5,
-/// the LSTM's `dW_hh` (1024 x 256, summed over 2010 rows) alone: 1.10-1.17x as fast with AVX2,
-/// 1.13x with AVX-512; inside an RSAC update, where `dxp` is no longer in cache, 57-64 -> 81-89
-/// GFLOP/s (AVX2, a slow minute of the VM). The whole update: 0.96-1.00x as long.
-#[allow(clippy::too_many_arguments)]
-fn wide_tn_by_transpose<T: Scalar>(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[T],
-    a_row: usize,
-    b: &[T],
-    b_strides: [usize; 3],
-    accumulate: bool,
-    c: &mut [T],
-) {
-    let words = (m * n * std::mem::size_of::<T>()).div_ceil(8);
-    let mut buf = WIDE_TN.with(|s| s.take());
-    if buf.len() < words {
-        buf = vec![0.0; words];
+impl<'a, T: Scalar> WeightGradient<'a, T> {
+    /// The product of one module (`a`, `b` from its offsets) if a route fits it.
+    fn route(geo: &GemmGeometry, a: &'a [T], b: &'a [T], accumulate: bool) -> Option<Self> {
+        let (m, n, k) = (geo.m, geo.n, geo.k);
+        if geo.a_strides[0] != 1 {
+            return None;
+        }
+        let route = if n <= NARROW_TN && m >= 64 && k >= 64 {
+            Route::Narrow
+        } else if m > n && m >= 256 && n >= 64 && k >= 1000 {
+            Route::Transposed
+        } else {
+            return None;
+        };
+        Some(WeightGradient { m, n, k, a, a_row: geo.a_strides[1], b, b_strides: geo.b_strides, accumulate, route })
     }
-    let s: &mut [T] = &mut bytemuck::cast_slice_mut(&mut buf[..words])[..m * n];
-    // SAFETY: sᵀ[j, i] = Σ_l B[l, j]·A[l, i] reads a[l·a_row + i] (l < k, i < m) and
-    // b[l·b0 + j·b1] (j < n), the same elements the direct product reads; `s` is m·n long.
-    unsafe {
-        T::gemm_raw(
-            n,
-            k,
-            m,
-            T::ONE,
-            b.as_ptr(),
-            b_strides[1] as isize,
-            b_strides[0] as isize,
-            a.as_ptr(),
-            a_row as isize,
-            1,
-            T::ZERO,
-            s.as_mut_ptr(),
-            m as isize,
-            1,
-        );
+
+    fn run(&self, c: &mut [T]) {
+        match self.route {
+            Route::Narrow => self.narrow(c),
+            Route::Transposed => self.transposed(c),
+        }
     }
-    // c[i, j] (+)= s[j, i], 32 rows of c at a time, each read along the rows of s (for an
-    // LSTM they are 4 KiB apart: read down its columns instead, the add took 2x as long). On
-    // the pool's threads when the product was: with the add serial, a two-thread AVX-512 RSAC
-    // update took 1.00-1.03x as long as without this route, 0.95-0.97x with it split.
-    const ROWS: usize = 32;
-    let s = &*s;
-    let add = |i0: usize, rows: &mut [T]| {
-        for j in 0..n {
-            let sj = &s[j * m + i0..][..rows.len() / n];
-            for (r, &v) in sj.iter().enumerate() {
-                let o = &mut rows[r * n + j];
-                *o = if accumulate { *o + v } else { v };
+
+    /// A narrow `n`: one pass down the rows of A, each row scaled into `n` accumulator rows
+    /// that stay in L1. The first layer's `dW_ih += dxpᵀ·x` (1024 x 3, summed over 2010 rows)
+    /// took the `gemm` crate 1.8 ms, about 7 GFLOP/s; this is one read of `dxp`.
+    fn narrow(&self, c: &mut [T]) {
+        let (m, n, b, bs) = (self.m, self.n, self.b, self.b_strides);
+        let mut acc = vec![T::ZERO; n * m];
+        for l in 0..self.k {
+            let arow = &self.a[l * self.a_row..][..m];
+            for (j, accj) in acc.chunks_exact_mut(m).enumerate() {
+                let blj = b[l * bs[0] + j * bs[1]];
+                for (s, &v) in accj.iter_mut().zip(arow) {
+                    *s += v * blj;
+                }
             }
         }
-    };
-    if super::scalar::products_threaded(n, m, k) {
-        c[..m * n].par_chunks_mut(ROWS * n).enumerate().for_each(|(b, rows)| add(b * ROWS, rows));
-    } else {
-        c[..m * n].chunks_mut(ROWS * n).enumerate().for_each(|(b, rows)| add(b * ROWS, rows));
+        for (i, row) in c.chunks_exact_mut(n).enumerate() {
+            for (j, o) in row.iter_mut().enumerate() {
+                let v = acc[j * m + i];
+                *o = if self.accumulate { *o + v } else { v };
+            }
+        }
     }
-    WIDE_TN.with(|w| w.replace(buf));
+
+    /// A wide `dxp` (an LSTM's is 4H wide) and a narrower `B` (`x` or `h`): computed as
+    /// `cᵀ = Bᵀ·op(A)ᵀ` into a scratch and added back transposed. The `gemm` crate (it
+    /// transposes a row-major output itself) then reads the wide `dxp` in whole cache lines
+    /// when it packs it: computed directly, it gathers panels a few columns wide from rows 4 KiB
+    /// apart, which share L1 sets. On a Zen 5, the LSTM's `dW_hh` (1024 x 256, summed over 2010
+    /// rows) alone: 1.14-1.18x as fast with AVX2, 1.13x with AVX-512; inside an RSAC update,
+    /// where `dxp` is no longer in cache, 57-64 -> 81-89 GFLOP/s (AVX2, a slow minute of the
+    /// VM). The whole update: 0.96-1.00x as long.
+    fn transposed(&self, c: &mut [T]) {
+        let (m, n, k, a, b, accumulate) = (self.m, self.n, self.k, self.a, self.b, self.accumulate);
+        let words = (m * n * std::mem::size_of::<T>()).div_ceil(8);
+        let mut buf = WIDE_TN.with(|s| s.take());
+        if buf.len() < words {
+            buf = vec![0.0; words];
+        }
+        let s: &mut [T] = &mut bytemuck::cast_slice_mut(&mut buf[..words])[..m * n];
+        // SAFETY: sᵀ[j, i] = Σ_l B[l, j]·A[l, i] reads a[l·a_row + i] (l < k, i < m) and
+        // b[l·b0 + j·b1] (j < n), the same elements the direct product reads; `s` is m·n long.
+        unsafe {
+            T::gemm_raw(
+                n,
+                k,
+                m,
+                T::ONE,
+                b.as_ptr(),
+                self.b_strides[1] as isize,
+                self.b_strides[0] as isize,
+                a.as_ptr(),
+                self.a_row as isize,
+                1,
+                T::ZERO,
+                s.as_mut_ptr(),
+                m as isize,
+                1,
+            );
+        }
+        // c[i, j] (+)= s[j, i], 32 rows of c at a time, each read along the rows of s (for an
+        // LSTM they are 4 KiB apart: read down its columns instead, the add took 2x as long). On
+        // the pool's threads when the product was: with the add serial, a two-thread AVX-512 RSAC
+        // update took 1.00-1.03x as long as without this route, 0.95-0.97x with it split.
+        const ROWS: usize = 32;
+        let s = &*s;
+        let add = |i0: usize, rows: &mut [T]| {
+            for j in 0..n {
+                let sj = &s[j * m + i0..][..rows.len() / n];
+                for (r, &v) in sj.iter().enumerate() {
+                    let o = &mut rows[r * n + j];
+                    *o = if accumulate { *o + v } else { v };
+                }
+            }
+        };
+        if super::scalar::products_threaded(n, m, k) {
+            c[..m * n].par_chunks_mut(ROWS * n).enumerate().for_each(|(b, rows)| add(b * ROWS, rows));
+        } else {
+            c[..m * n].chunks_mut(ROWS * n).enumerate().for_each(|(b, rows)| add(b * ROWS, rows));
+        }
+        WIDE_TN.with(|w| w.replace(buf));
+    }
 }
 
 /// Threads the `gemm` crate may use for large products (rayon's pool: `RAYON_NUM_THREADS`, else
