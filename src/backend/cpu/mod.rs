@@ -858,7 +858,7 @@ const NARROW_TN: usize = 8;
 thread_local! {
     /// `WeightGradient::transposed`'s product, kept between calls (taken while in use, so a
     /// call nested on this thread by rayon's work stealing allocates its own).
-    static WIDE_TN: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+    static TRANSPOSED_SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl<'a, T: Scalar> WeightGradient<'a, T> {
@@ -919,7 +919,7 @@ impl<'a, T: Scalar> WeightGradient<'a, T> {
     fn transposed(&self, c: &mut [T]) {
         let (m, n, k, a, b, accumulate) = (self.m, self.n, self.k, self.a, self.b, self.accumulate);
         let words = (m * n * std::mem::size_of::<T>()).div_ceil(8);
-        let mut buf = WIDE_TN.with(|s| s.take());
+        let mut buf = TRANSPOSED_SCRATCH.with(|s| s.take());
         if buf.len() < words {
             buf = vec![0.0; words];
         }
@@ -964,7 +964,7 @@ impl<'a, T: Scalar> WeightGradient<'a, T> {
         } else {
             c[..m * n].chunks_mut(ROWS * n).enumerate().for_each(|(b, rows)| add(b * ROWS, rows));
         }
-        WIDE_TN.with(|w| w.replace(buf));
+        TRANSPOSED_SCRATCH.with(|w| w.replace(buf));
     }
 }
 
