@@ -670,10 +670,10 @@ fn narrow_transposed_products_match_a_plain_loop() {
 /// AVX2 one is otherwise never taken), on the shapes it takes.
 #[test]
 fn step_products_match_gemm() {
-    use rocp_gpu::backend::scalar::StepPath;
+    use rocp_gpu::backend::scalar::Isa;
     use rocp_gpu::backend::Scalar;
-    let mut paths: Vec<Option<StepPath>> = vec![None];
-    paths.extend(StepPath::available().map(Some));
+    let mut paths: Vec<Option<Isa>> = vec![None];
+    paths.extend(Isa::all().map(Some));
     eprintln!("paths: {paths:?} (None: f32::step_product, whichever it takes)");
     let mut rng = Rng::fresh("step products");
     for &path in &paths {
@@ -692,7 +692,9 @@ fn step_products_match_gemm() {
                     unsafe {
                         match path {
                             None => f32::step_product(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc),
-                            Some(path) => path.run(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc),
+                            Some(path) => {
+                                path.step_product(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc)
+                            }
                         }
                         f32::gemm_raw(
                             m,

@@ -261,15 +261,12 @@ fn run_local_and_status_in_every_state() {
         assert!(Instant::now() < deadline, "task 2 not running with a checkpoint after 120 s: {t:?}");
         std::thread::sleep(Duration::from_millis(20));
     }
-    extern "C" {
-        fn kill(pid: i32, sig: i32) -> i32;
-    }
     // SAFETY (each kill): kill(2) on the process group the test started
-    let signal = |sig: i32| assert_eq!(unsafe { kill(-(child.id() as i32), sig) }, 0, "signal {sig}");
+    let signal = |sig: i32| assert_eq!(unsafe { libc::kill(-(child.id() as i32), sig) }, 0, "signal {sig}");
     // paused (SIGSTOP) while it is looked at: it keeps its lock but cannot finish meanwhile (a
     // second runner waits 2 s for the lock, longer than the rest of the task takes on a fast
     // core)
-    signal(19);
+    signal(libc::SIGSTOP);
     let table = ok(&["sweep", "status", &ds]);
     assert!(table.lines().any(|l| l.starts_with("2 ") && l.contains(" running ")), "{table}");
     // a second runner of the same task is refused
@@ -277,8 +274,8 @@ fn run_local_and_status_in_every_state() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("already running"), "{err}");
     // SIGTERM waits while it is stopped, and is handled first once it continues
-    signal(15);
-    signal(18);
+    signal(libc::SIGTERM);
+    signal(libc::SIGCONT);
     let code = child.wait().unwrap().code();
     assert_eq!(code, Some(75), "a stopped task exits 75");
     let t2 = state(&d, 2);

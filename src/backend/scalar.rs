@@ -255,31 +255,31 @@ unsafe fn step_product_f32(
     c: *mut f32,
     ldc: usize,
 ) {
-    for path in StepPath::available() {
-        if path.takes(m, k, n) {
-            return path.run(m, k, n, a, lda, p, c, ldc);
+    for isa in Isa::all() {
+        if isa.takes(m, k, n) {
+            return isa.step_product(m, k, n, a, lda, p, c, ldc);
         }
     }
     step_product_gemm(m, k, n, a, lda, p, c, ldc)
 }
 
-/// A way `step_product_f32` can run: gemm's microkernels of one ISA, called directly.
-#[doc(hidden)]
+/// The vector ISAs the CPU backend has its own f32 kernels for (x86-64): the steps' products
+/// below (gemm's microkernels called directly) and the forward's gate loops (`cpu::simd`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum StepPath {
-    /// 4 vectors of 16 units: one call per batch-row group covers all `n ≤ 64` units
+pub enum Isa {
+    /// AVX-512F, 16 lanes. The steps' products: 4 vectors of 16 units, so one call per
+    /// batch-row group covers all `n ≤ 64` units.
     Avx512,
-    /// AVX2 + FMA, 2 vectors of 8: 16 units a call (through `gemm_raw`, with its per-call
-    /// planning: a layer step's products 1.1-1.15x as long, the one-thread forward + BPTT
-    /// 1.02-1.09x; session 14, on Zen 5 with AVX-512 hidden)
-    Fma,
+    /// AVX2 + FMA, 8 lanes. The steps' products: 2 vectors of 8, 16 units a call (through
+    /// `gemm_raw` before session 14, with its per-call planning, a layer step's products took
+    /// 1.1-1.15x as long and the one-thread forward + BPTT 1.02-1.09x; Zen 5, AVX-512 hidden).
+    Avx2,
 }
 
-impl StepPath {
-    /// The paths this CPU has, first choice first (none off x86-64). Tests run each against
-    /// `gemm_raw`: on an AVX-512 machine both, where the AVX2 one is otherwise only taken for
-    /// panels of 8, 24 or 40 units.
-    pub fn available() -> impl Iterator<Item = StepPath> {
+impl Isa {
+    /// The ISAs this CPU has, widest first (none off x86-64). Tests run each: on an AVX-512
+    /// machine the AVX2 kernels are otherwise only taken for step panels of 8, 24 or 40 units.
+    pub fn all() -> impl Iterator<Item = Isa> {
         #[cfg(target_arch = "x86_64")]
         let has = [
             std::is_x86_feature_detected!("avx512f"),
@@ -287,29 +287,43 @@ impl StepPath {
         ];
         #[cfg(not(target_arch = "x86_64"))]
         let has = [false, false];
-        [StepPath::Avx512, StepPath::Fma].into_iter().zip(has).filter_map(|(p, h)| h.then_some(p))
+        [Isa::Avx512, Isa::Avx2].into_iter().zip(has).filter_map(|(p, h)| h.then_some(p))
+    }
+
+    /// The widest ISA this CPU has.
+    pub fn detect() -> Option<Isa> {
+        Isa::all().next()
+    }
+
+    /// As the benchmark tables name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "AVX-512",
+            Isa::Avx2 => "AVX2 + FMA",
+        }
     }
 
     fn lanes(self) -> usize {
         match self {
-            StepPath::Avx512 => 16,
-            StepPath::Fma => 8,
+            Isa::Avx512 => 16,
+            Isa::Avx2 => 8,
         }
     }
 
-    /// `gemm` takes other paths for one row (a matrix-vector product) and for k ≤ 2.
+    /// Whether `step_product` takes this shape: `gemm` takes other paths for one row (a
+    /// matrix-vector product) and for k ≤ 2.
     pub fn takes(self, m: usize, k: usize, n: usize) -> bool {
         let lanes = self.lanes();
         (2..=64).contains(&m) && n.is_multiple_of(lanes) && (lanes..=64).contains(&n) && k > 2
     }
 
-    /// `Scalar::step_product` on this path.
+    /// `Scalar::step_product` through this ISA's gemm microkernels.
     ///
     /// # Safety
-    /// As `Scalar::step_product`. Panics unless the CPU has the path (`available`) and the path
-    /// `takes` the shape.
+    /// As `Scalar::step_product`. Panics unless the CPU has the ISA (`all`) and it `takes` the
+    /// shape.
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn run(
+    pub unsafe fn step_product(
         self,
         m: usize,
         k: usize,
@@ -320,13 +334,11 @@ impl StepPath {
         c: *mut f32,
         ldc: usize,
     ) {
-        assert!(self.takes(m, k, n) && StepPath::available().any(|q| q == self), "{self:?} for {m}x{k}x{n}");
+        assert!(self.takes(m, k, n) && Isa::all().any(|q| q == self), "{self:?} for {m}x{k}x{n}");
         #[cfg(target_arch = "x86_64")]
         match self {
-            StepPath::Avx512 => {
-                step_product_ukr(&gemm_f32::microkernel::avx512f::f32::UKR, 16, m, k, n, a, lda, p, c, ldc)
-            }
-            StepPath::Fma => step_product_ukr(&gemm_f32::microkernel::fma::f32::UKR, 8, m, k, n, a, lda, p, c, ldc),
+            Isa::Avx512 => step_product_ukr(&gemm_f32::microkernel::avx512f::f32::UKR, 16, m, k, n, a, lda, p, c, ldc),
+            Isa::Avx2 => step_product_ukr(&gemm_f32::microkernel::fma::f32::UKR, 8, m, k, n, a, lda, p, c, ldc),
         }
         #[cfg(not(target_arch = "x86_64"))]
         let _ = (a, lda, p, c, ldc);

@@ -169,24 +169,13 @@ pub fn machine() -> String {
     format!("{model}, {cores} cores, L2 {} KiB per core, {}", crate::backend::cpu::l2_bytes() / 1024, simd_tier())
 }
 
-/// "AVX-512", "AVX2 + FMA" or the portable build's ("SSE2" on x86-64, "NEON" on aarch64).
+/// "AVX-512", "AVX2 + FMA" (`Isa::name`) or the portable build's ("SSE2" on x86-64, "NEON" on
+/// aarch64).
 fn simd_tier() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            "AVX-512"
-        } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            "AVX2 + FMA"
-        } else {
-            "SSE2"
-        }
-    }
-    #[cfg(target_arch = "aarch64")]
-    {
-        "NEON"
-    }
-    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-    {
-        "portable"
+    match crate::backend::scalar::Isa::detect() {
+        Some(isa) => isa.name(),
+        None if cfg!(target_arch = "x86_64") => "SSE2",
+        None if cfg!(target_arch = "aarch64") => "NEON",
+        None => "portable",
     }
 }

@@ -240,7 +240,7 @@ impl<T: Scalar> CpuBackend<T> {
                         for gi in 0..g {
                             let d = &mut d[(gi * n + c0) * h..][..h * nc];
                             #[cfg(target_arch = "x86_64")]
-                            if simd::is_f32::<T>() && simd::available() {
+                            if simd::is_f32::<T>() && simd::Isa::detect() == Some(simd::Isa::Avx512) {
                                 let units = &s[(gi * h + j0 + c0) * h..][..nc * h];
                                 // SAFETY: the CPU has AVX-512F; the lengths are checked inside
                                 unsafe { simd::transpose(simd::f32s(units), h, nc, h, simd::f32s_mut(d), nc) };
@@ -845,10 +845,10 @@ struct WeightGradient<'a, T> {
 enum Route {
     /// n ≤ `NARROW_TN`, m ≥ 64, k ≥ 64: `WeightGradient::narrow`.
     Narrow,
-    /// m > n, m ≥ 256, n ≥ 64, k ≥ 1000: `WeightGradient::transposed`. (Zen 5, AVX2: n = 32
-    /// was 1.1-1.5x slower that way, n = 64 up to 1.3x faster; an RSAC update at T = 50,
-    /// k = 510, where the transposed add eats the product's gain of about a tenth, 1.00-1.02x
-    /// as long, at T = 200 0.96-1.00x.)
+    /// m > n, m ≥ 256, n ≥ 64, k ≥ 1000: `WeightGradient::transposed`. (Zen 5, AVX2, the
+    /// product alone: n = 32 1.09-1.68x as long that way, n = 64 1.34x as fast; an RSAC update
+    /// at T = 50, k = 510, where the transposed add eats the product's gain of about a tenth,
+    /// 1.00-1.02x as long, at T = 200 0.95-1.00x.)
     Transposed,
 }
 
@@ -915,7 +915,7 @@ impl<'a, T: Scalar> WeightGradient<'a, T> {
     /// apart, which share L1 sets. On a Zen 5, the LSTM's `dW_hh` (1024 x 256, summed over 2010
     /// rows) alone: 1.14-1.18x as fast with AVX2, 1.13x with AVX-512; inside an RSAC update,
     /// where `dxp` is no longer in cache, 57-64 -> 81-89 GFLOP/s (AVX2, a slow minute of the
-    /// VM). The whole update: 0.96-1.00x as long.
+    /// VM). The whole update: 0.95-1.00x as long.
     fn transposed(&self, c: &mut [T]) {
         let (m, n, k, a, b, accumulate) = (self.m, self.n, self.k, self.a, self.b, self.accumulate);
         let words = (m * n * std::mem::size_of::<T>()).div_ceil(8);

@@ -6,8 +6,9 @@
 //! same order as the shader (the forward's in f32 on AVX-512 or AVX2: the same loops
 //! hand-vectorised, `simd`). With several threads, each has the same share of every step's
 //! tasks (its weights stay in its cache) and takes over the others' when they are late; a step
-//! starts when the previous one's tasks are all done. Tasks write disjoint units, and nothing a task writes is read by another
-//! task of the same step: that is what makes the shared buffers below sound.
+//! starts when the previous one's tasks are all done. Tasks write disjoint units, and nothing a
+//! task writes is read by another task of the same step: that is what makes the shared buffers
+//! below sound.
 //!
 //! The forward product `h·W_hhᵀ` reads a transposed copy of W_hh, the backward product `da·W_hh`
 //! a copy of W_hh, both packed per task (`CpuBackend::packed`, cached by the backend until the

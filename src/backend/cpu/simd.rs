@@ -40,19 +40,6 @@ pub(super) fn f32s_mut<T: 'static>(s: &mut [T]) -> &mut [f32] {
     unsafe { std::slice::from_raw_parts_mut(s.as_mut_ptr().cast(), s.len()) }
 }
 
-/// Whether the kernels below may run (x86-64 with AVX-512F; detection is cached by std).
-#[inline(always)]
-pub(super) fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 #[cfg(target_arch = "x86_64")]
 pub(super) use x86::*;
 
@@ -283,24 +270,8 @@ mod x86 {
         }
     }
 
-    /// Which gate kernel this CPU runs, if any: AVX-512F, else AVX2 + FMA.
-    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-    pub enum Isa {
-        Avx512,
-        Avx2,
-    }
-
-    impl Isa {
-        pub fn detect() -> Option<Isa> {
-            Isa::all().next()
-        }
-        /// Every kernel this CPU can run, the widest first (tests run each).
-        pub fn all() -> impl Iterator<Item = Isa> {
-            let avx512 = std::is_x86_feature_detected!("avx512f");
-            let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
-            [avx512.then_some(Isa::Avx512), avx2.then_some(Isa::Avx2)].into_iter().flatten()
-        }
-    }
+    /// Which gate kernel this CPU runs: `Isa::detect` (AVX-512F, else AVX2 + FMA).
+    pub use crate::backend::scalar::Isa;
 
     /// Where `gates_task` finds a row's input projections (gate k, unit j of batch row r).
     pub enum TaskInput<'a> {
@@ -672,8 +643,8 @@ mod x86 {
 
         #[test]
         fn transpose_matches_a_plain_loop() {
-            if !available() {
-                eprintln!("no AVX-512F on this CPU: the f32 kernels are not used here");
+            if Isa::detect() != Some(Isa::Avx512) {
+                eprintln!("no AVX-512F on this CPU: the transpose is not used here");
                 return;
             }
             let mut seed = 0x9e37_79b9_7f4a_7c15u64;
