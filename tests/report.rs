@@ -21,7 +21,12 @@ fn tmp(name: &str) -> PathBuf {
 
 /// Tiny networks and budgets: the point is the records, not learning.
 fn run(root: &Path, algo: &str, env: &str, seed: u64, steps: u64, every: u64) -> PathBuf {
-    let sets: Vec<String> = [
+    run_with(root, algo, env, seed, steps, every, &[])
+}
+
+/// [`run`] with more `--set`s (`cell=gru`).
+fn run_with(root: &Path, algo: &str, env: &str, seed: u64, steps: u64, every: u64, extra: &[&str]) -> PathBuf {
+    let mut sets: Vec<String> = [
         format!("steps={steps}"),
         format!("seed={seed}"),
         format!("warmup_steps={every}"),
@@ -33,6 +38,7 @@ fn run(root: &Path, algo: &str, env: &str, seed: u64, steps: u64, every: u64) ->
         "batch_size=2".into(),
     ]
     .into();
+    sets.extend(extra.iter().map(|s| s.to_string()));
     let cfg = Config::resolve(Some(algo), Some(env), None, &sets).unwrap();
     let dir = root.join(env).join(algo).join(format!("seed-{seed}"));
     train(&CpuBackend::<f32>::new(), &cfg, Some(&dir), false).unwrap();
@@ -41,7 +47,8 @@ fn run(root: &Path, algo: &str, env: &str, seed: u64, steps: u64, every: u64) ->
 
 /// The runs, made once for all tests: push-r-bump RSAC and RSAC-Share (two seeds each, with an
 /// evaluation recording of each case), RSAC on pendulum-p (one seed) with SAC on the full-state
-/// pendulum as its reference (two seeds), RSAC on watermaze with a recording.
+/// pendulum as its reference (two seeds), RSAC on watermaze with a recording, RSAC with a GRU
+/// on pendulum-v (the cell ablation of the paper's table 4).
 fn runs() -> &'static Path {
     static ROOT: OnceLock<PathBuf> = OnceLock::new();
     ROOT.get_or_init(|| {
@@ -60,6 +67,7 @@ fn runs() -> &'static Path {
         eval_checkpoint(&be, &d, 1, 0, Some(&d.join("eval.mcap"))).unwrap();
         let d = run(&root, "rsac", "watermaze", 0, 400, 200);
         eval_checkpoint(&be, &d, 2, 0, Some(&d.join("eval-record.mcap"))).unwrap();
+        run_with(&root, "rsac", "pendulum-v", 0, 400, 200, &["cell=gru"]);
         root
     })
 }
@@ -151,15 +159,18 @@ fn report_over_real_runs() {
     let root = runs();
     let out = tmp("out");
     let r = report::report(&[root.display().to_string()], &Options::new(&out)).unwrap();
-    assert_eq!(r.runs, 8);
-    assert_eq!(r.experiments, 5, "push-r-bump x2, pendulum, pendulum-p, watermaze");
+    assert_eq!(r.runs, 9);
+    assert_eq!(r.experiments, 6, "push-r-bump x2, pendulum, pendulum-p, watermaze, pendulum-v");
     assert!(r.warnings.is_empty(), "{:?}", r.warnings);
 
     // every expected figure, in both formats
     let mut stems = vec!["curves".to_string(), "cost".to_string(), "success_push-r-bump".to_string()];
-    for env in ["push-r-bump", "pendulum", "pendulum-p", "watermaze"] {
+    for env in ["push-r-bump", "pendulum", "pendulum-p", "watermaze", "pendulum-v"] {
         stems.push(format!("curves_{env}"));
         stems.push(format!("stats_{env}"));
+    }
+    for table in ["sensor_integration", "memory_tasks", "share", "cells"] {
+        stems.push(format!("paper_{table}"));
     }
     for s in &stems {
         for ext in ["svg", "png"] {
@@ -198,6 +209,24 @@ fn report_over_real_runs() {
     assert!(c.contains("sac-state on pendulum (final, 2 seeds)"), "reference line");
     assert!(c.contains("1 seed only"), "one-seed note");
     assert!(svg_text["cost.svg"].contains("CPU") || svg_text["cost.svg"].contains("cpu"), "device named");
+    // the paper's layouts: each panel holds its experiments, or says that the report has none
+    let has = |stem: &str, texts: &[&str]| {
+        for t in texts {
+            assert!(svg_text[&format!("{stem}.svg")].contains(t), "{stem}: no {t:?}");
+        }
+    };
+    let none = "no runs of these in the report";
+    has("paper_sensor_integration", &["pendulum: DDPG, TD3, SAC (state)", "sac (2 seeds)", "rsac-gru (1 seed)", none]);
+    has("paper_sensor_integration", &["pendulum-v", "sac-state on pendulum (final, 2 seeds)"]);
+    assert!(!svg_text["paper_sensor_integration.svg"].contains("cartpole"), "rows only for domains with runs");
+    has("paper_memory_tasks", &["watermaze", "reacher-pomdp", none]);
+    has(
+        "paper_memory_tasks",
+        &["rsac, success rate per seed", "rsac-share, success rate per seed", "rsac-share seed 1"],
+    );
+    has("paper_share", &["push-r-bump: return", "push-r-bump: Q1/Q2 correlation", "push-r-bump: mean Q1"]);
+    has("paper_cells", &["pendulum-v", "rsac-gru (1 seed)"]);
+    assert!(!svg_text["paper_cells.svg"].contains("pendulum-p"), "pendulum-p has no cell ablation");
 
     // the index is well-formed and every picture it shows exists
     let html = std::fs::read_to_string(out.join("index.html")).unwrap();
@@ -213,7 +242,7 @@ fn report_over_real_runs() {
     // the tables hold the MCAP files' numbers
     let evals = evals_from_mcap(root);
     let rows = csv(&out.join("returns.csv"));
-    assert_eq!(rows.len(), 5);
+    assert_eq!(rows.len(), 6);
     for row in &rows {
         let seeds = &evals[&(row["env"].clone(), row["algo"].clone())];
         assert_eq!(row["seeds"].split(' ').count(), seeds.len());
@@ -236,7 +265,7 @@ fn report_over_real_runs() {
     assert_over_seeds(&as_row(prb[1]), "v", &at(150));
     assert_over_seeds(&as_row(prb[3]), "v", &at(300));
     // cost: ms per update from /perf, one row per experiment
-    assert_eq!(csv(&out.join("cost.csv")).len(), 5);
+    assert_eq!(csv(&out.join("cost.csv")).len(), 6);
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(md.contains("| push-r-bump | rsac-share | 0, 1 | 300 |"), "{md}");
 }

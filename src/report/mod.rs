@@ -10,6 +10,7 @@
 //! - `tables.md`, `returns.csv`, `returns_at_budgets.csv`, `cost.csv`;
 //! - `traj_*.*` from evaluation recordings (`*.mcap` in a run directory) and `memory_*.*`: the
 //!   summarizer's states of one layer along recorded episodes on their principal components;
+//! - `paper_*.*`: the same curves in the paper's own layouts ([`paper`]);
 //! - `index.html` showing all of it.
 //!
 //! Data that stops short (a killed run, a run still going, one seed) is drawn as far as it goes
@@ -17,6 +18,7 @@
 //! names it. Every figure is written as SVG and PNG.
 
 mod html;
+mod paper;
 pub mod pca;
 pub mod plot;
 pub mod recording;
@@ -112,7 +114,14 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         let caption = format!("{env}: evaluation return (mean over seeds, min–max shaded)");
         let fig = plot::Curves {
             title: format!("Learning curves: {env}"),
-            panels: vec![Panel { caption: caption.clone(), y_desc: "return".into(), sets, refs, y_range: None }],
+            panels: vec![Panel {
+                caption: caption.clone(),
+                y_desc: "return".into(),
+                sets,
+                refs,
+                y_range: None,
+                empty: None,
+            }],
             band: Band::MinMax,
             cols: 1,
             panel_size: (1100, 680),
@@ -147,6 +156,18 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         entries,
     });
 
+    // ---- the paper's own multi-panel layouts
+    let mut entries = Vec::new();
+    for p in paper::figures(&groups, &colors) {
+        files.extend(plot::save(&p.fig, &opts.out, p.stem)?);
+        entries.push(html::Entry { stem: p.stem.into(), caption: p.caption.into() });
+    }
+    sections.push(html::Section {
+        title: "The paper's figures".into(),
+        intro: "The same curves in the paper's layouts (tables 1 to 4 of Yang & Nguyen); a panel whose experiments are not in this report says so.".into(),
+        entries,
+    });
+
     // ---- success rate per seed
     let mut entries = Vec::new();
     for env in &envs {
@@ -154,21 +175,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         if !gs.iter().any(|g| g.runs.iter().any(|r| !r.series("/eval", "success_rate").is_empty())) {
             continue;
         }
-        let mut sets = Vec::new();
-        for g in &gs {
-            for (k, r) in g.runs.iter().enumerate() {
-                let points = r
-                    .series("/eval", "success_rate")
-                    .into_iter()
-                    .map(|(step, v)| Point { step, n: 1, mean: v, min: v, max: v, std: 0.0 })
-                    .collect();
-                sets.push(CurveSet {
-                    label: format!("{} seed {}", g.label, r.seed),
-                    color: plot::shade(colors.of(&g.label), k),
-                    points,
-                });
-            }
-        }
+        let sets = gs.iter().flat_map(|g| success_sets(g, &colors)).collect();
         let notes: Vec<String> = gs.iter().flat_map(|g| g.notes()).collect();
         let caption = format!("{env}: success rate of each seed's evaluation episodes");
         let fig = plot::Curves {
@@ -179,6 +186,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
                 sets,
                 refs: vec![],
                 y_range: Some((-0.05, 1.05)),
+                empty: None,
             }],
             band: Band::MinMax,
             cols: 1,
@@ -220,7 +228,14 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
                     })
                     .filter(|s| !s.points.is_empty())
                     .collect();
-                Panel { caption: caption.to_string(), y_desc: y.to_string(), sets, refs: vec![], y_range: None }
+                Panel {
+                    caption: caption.to_string(),
+                    y_desc: y.to_string(),
+                    sets,
+                    refs: vec![],
+                    y_range: None,
+                    empty: None,
+                }
             })
             .collect();
         let fig = plot::Curves {
@@ -333,6 +348,23 @@ fn thinning_note(g: &Group, points: &[Point]) -> Option<String> {
     ))
 }
 
+/// One curve per seed of `g`: its evaluations' success rate, in shades of `g`'s colour.
+fn success_sets(g: &Group, colors: &Colors) -> Vec<CurveSet> {
+    g.runs
+        .iter()
+        .enumerate()
+        .map(|(k, r)| CurveSet {
+            label: format!("{} seed {}", g.label, r.seed),
+            color: plot::shade(colors.of(&g.label), k),
+            points: r
+                .series("/eval", "success_rate")
+                .into_iter()
+                .map(|(step, v)| Point { step, n: 1, mean: v, min: v, max: v, std: 0.0 })
+                .collect(),
+        })
+        .collect()
+}
+
 /// Legend label: the experiment and its seed count.
 fn seeds_label(g: &Group) -> String {
     format!("{} ({} seed{})", g.label, g.runs.len(), if g.runs.len() == 1 { "" } else { "s" })
@@ -342,6 +374,11 @@ fn seeds_label(g: &Group) -> String {
 /// version, at the mean over its seeds of their final evaluation.
 fn reference_lines(groups: &[Group], env: &str, notes: &mut Vec<String>) -> Vec<RefLine> {
     let Some(full) = runs::full_state_of(env) else { return vec![] };
+    state_references(groups, full, notes)
+}
+
+/// The dashed line of each SAC experiment on the full-state env `full`.
+fn state_references(groups: &[Group], full: &str, notes: &mut Vec<String>) -> Vec<RefLine> {
     groups
         .iter()
         .filter(|g| g.env == full && g.algo == "sac")

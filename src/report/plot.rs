@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::anyhow;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use rocp_envs::render::{range_of, register_fonts, tick, FONT};
 
 use super::pca::Pca;
@@ -119,8 +120,10 @@ where
     DB::ErrorType: 'static,
 {
     let (w, h) = area.dim_in_pixel();
-    area.draw_text(caption, &TextStyle::from((FONT, 17).into_font()), (10, 6))?;
-    area.draw_text(why, &TextStyle::from((FONT, 15).into_font()).color(&GREY), (w as i32 / 2 - 120, h as i32 / 2))?;
+    let centred = Pos::new(HPos::Center, VPos::Top);
+    area.draw_text(caption, &TextStyle::from((FONT, 17).into_font()).pos(centred), (w as i32 / 2, 10))?;
+    let style = TextStyle::from((FONT, 15).into_font()).color(&GREY).pos(Pos::new(HPos::Center, VPos::Center));
+    area.draw_text(why, &style, (w as i32 / 2, h as i32 / 2))?;
     Ok(())
 }
 
@@ -157,12 +160,13 @@ pub fn curve_panel<DB: DrawingBackend>(
     refs: &[RefLine],
     y_range: Option<(f64, f64)>,
     font: u32,
+    empty: Option<&str>,
 ) -> DrawResult
 where
     DB::ErrorType: 'static,
 {
     if sets.iter().all(|s| s.points.is_empty()) {
-        return empty_panel(area, caption, "no data logged");
+        return empty_panel(area, caption, empty.unwrap_or("no data logged"));
     }
     let lo_hi = |p: &Point| match band {
         Band::MinMax => (p.min, p.max),
@@ -285,6 +289,8 @@ pub struct Panel {
     pub refs: Vec<RefLine>,
     /// A fixed y range (success rates: 0 to 1), else fitted to the data.
     pub y_range: Option<(f64, f64)>,
+    /// What the panel says when it has nothing to draw (default: no data logged).
+    pub empty: Option<String>,
 }
 
 /// Curves against steps in a grid of panels (one per env, or one per statistic).
@@ -321,7 +327,7 @@ impl Figure for Curves {
         let cells = body.split_evenly((r, c));
         let font = if self.panel_size.0 < 700 { 13 } else { 15 };
         for (cell, p) in cells.iter().zip(&self.panels) {
-            curve_panel(cell, &p.caption, &p.y_desc, &p.sets, self.band, &p.refs, p.y_range, font)?;
+            curve_panel(cell, &p.caption, &p.y_desc, &p.sets, self.band, &p.refs, p.y_range, font, p.empty.as_deref())?;
         }
         Ok(())
     }
