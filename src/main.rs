@@ -117,7 +117,8 @@ enum Command {
 
 #[derive(Subcommand)]
 enum ExportWhat {
-    /// RUN_DIR/metrics.mcap -> RUN_DIR/{train_episode,eval,update,perf}.csv
+    /// RUN_DIR/metrics.mcap -> RUN_DIR/{train_episode,eval,update,perf}.csv (give RUN_DIR or
+    /// its metrics.mcap)
     Csv { run_dir: std::path::PathBuf },
 }
 

@@ -62,6 +62,10 @@ fn mcap_round_trip_field_by_field() {
     assert_eq!(files.len(), 4);
     assert_eq!(eval_csv.lines().count(), 1 + evals.len());
     assert!(eval_csv.starts_with("step,wall_s,eval_return_mean"));
+    // the file itself names its run directory: the same files again
+    std::fs::remove_file(dir.join("eval.csv")).unwrap();
+    assert_eq!(rocp_gpu::metrics::export_csv(&dir.join("metrics.mcap")).unwrap(), files);
+    assert_eq!(std::fs::read_to_string(dir.join("eval.csv")).unwrap(), eval_csv);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -197,8 +197,13 @@ pub fn metadata_named(path: &Path, name: &str) -> Result<BTreeMap<String, String
     bail!("{}: no {name} metadata", path.display())
 }
 
-/// `rocp-gpu export csv RUN_DIR`: one CSV per channel (`train_episode.csv`, `eval.csv`, ...).
+/// `rocp-gpu export csv RUN_DIR`: one CSV per channel (`train_episode.csv`, `eval.csv`, ...)
+/// in the run directory. `RUN_DIR/metrics.mcap` names its run directory.
 pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>> {
+    let run_dir = match run_dir.parent() {
+        Some(dir) if run_dir.is_file() && run_dir.file_name().is_some_and(|n| n == "metrics.mcap") => dir,
+        _ => run_dir,
+    };
     if !run_dir.is_dir() {
         let what = if run_dir.exists() { "a file, not a run directory" } else { "no such run directory" };
         bail!("{}: {what}", run_dir.display());
