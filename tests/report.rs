@@ -218,6 +218,8 @@ fn report_over_real_runs() {
     let none = "no runs of these in the report";
     has("paper_sensor_integration", &["pendulum: DDPG, TD3, SAC (state)", "sac (2 seeds)", "rsac-gru (1 seed)", none]);
     has("paper_sensor_integration", &["pendulum-v", "sac-state on pendulum (final, 2 seeds)"]);
+    let one_seed = "pendulum-p: rsac: 1 seed only (seed 0)";
+    assert_eq!(svg_text["paper_sensor_integration.svg"].matches(one_seed).count(), 1, "notes: once each");
     assert!(!svg_text["paper_sensor_integration.svg"].contains("cartpole"), "rows only for domains with runs");
     has("paper_memory_tasks", &["watermaze", "reacher-pomdp", none]);
     has(

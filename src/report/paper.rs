@@ -28,6 +28,12 @@ pub fn figures(groups: &[Group], colors: &Colors) -> Vec<PaperFigure> {
     [sensor_integration(groups, colors), memory_tasks(groups, colors), share(groups, colors), cells(groups, colors)]
         .into_iter()
         .flatten()
+        .map(|mut p| {
+            // a note on a group or reference shared by several panels, once
+            let mut seen = std::collections::BTreeSet::new();
+            p.fig.notes.retain(|n| seen.insert(n.clone()));
+            p
+        })
         .collect()
 }
 
@@ -61,7 +67,6 @@ fn sensor_integration(groups: &[Group], colors: &Colors) -> Option<PaperFigure> 
     if panels.is_empty() {
         return None;
     }
-    notes.dedup();
     Some(PaperFigure {
         stem: "paper_sensor_integration",
         caption: "the paper's table 1 (sensor integration): a row per domain; DDPG/TD3/SAC and the recurrent agents on the state, then the position-only and velocity-only variants",
@@ -98,7 +103,6 @@ fn memory_tasks(groups: &[Group], colors: &Colors) -> Option<PaperFigure> {
         panels
             .push(success_panel(format!("{PUSH}: {}, success rate per seed", g.label), super::success_sets(g, colors)));
     }
-    notes.dedup();
     let cols = panels.len();
     Some(PaperFigure {
         stem: "paper_memory_tasks",
