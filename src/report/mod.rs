@@ -10,7 +10,7 @@
 //! - `tables.md`, `returns.csv`, `returns_at_budgets.csv`, `cost.csv`;
 //! - `traj_*.*` from evaluation recordings (`*.mcap` in a run directory) and `memory_*.*`: the
 //!   summarizer's states of one layer along recorded episodes on their principal components;
-//! - `paper_*.*`: the same curves in the paper's own layouts ([`paper`]);
+//! - `paper_*.*`: the same curves in the paper's own layouts (`paper.rs`);
 //! - `index.html` showing all of it.
 //!
 //! Data that stops short (a killed run, a run still going, one seed) is drawn as far as it goes
