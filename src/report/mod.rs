@@ -100,14 +100,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
     let mut all_notes = Vec::new();
     for env in &envs {
         let gs = of_env(env);
-        let sets: Vec<CurveSet> = gs
-            .iter()
-            .map(|g| CurveSet {
-                label: seeds_label(g),
-                color: colors.of(&g.label),
-                points: stats::curve(&g.runs, "/eval", "eval_return_mean"),
-            })
-            .collect();
+        let sets = curve_sets(&gs, &colors, "/eval", "eval_return_mean");
         let mut notes: Vec<String> = gs.iter().flat_map(|g| g.notes()).collect();
         notes.extend(gs.iter().zip(&sets).filter_map(|(g, s)| thinning_note(g, &s.points)));
         let refs = reference_lines(&groups, env, &mut notes);
@@ -219,15 +212,8 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         let panels = STATS
             .iter()
             .map(|(field, caption, y)| {
-                let sets = gs
-                    .iter()
-                    .map(|g| CurveSet {
-                        label: seeds_label(g),
-                        color: colors.of(&g.label),
-                        points: stats::curve(&g.runs, "/update", field),
-                    })
-                    .filter(|s| !s.points.is_empty())
-                    .collect();
+                let mut sets = curve_sets(&gs, &colors, "/update", field);
+                sets.retain(|s| !s.points.is_empty());
                 Panel {
                     caption: caption.to_string(),
                     y_desc: y.to_string(),
@@ -346,6 +332,17 @@ fn thinning_note(g: &Group, points: &[Point]) -> Option<String> {
         first.n,
         if fewest < first.n { format!(" (at the end {fewest})") } else { String::new() }
     ))
+}
+
+/// One curve per experiment: `field` of `topic`, mean over its seeds, in its colour.
+fn curve_sets(gs: &[&Group], colors: &Colors, topic: &str, field: &str) -> Vec<CurveSet> {
+    gs.iter()
+        .map(|g| CurveSet {
+            label: seeds_label(g),
+            color: colors.of(&g.label),
+            points: stats::curve(&g.runs, topic, field),
+        })
+        .collect()
 }
 
 /// One curve per seed of `g`: its evaluations' success rate, in shades of `g`'s colour.

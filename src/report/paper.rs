@@ -14,7 +14,6 @@ use crate::algo::{parse_algo, Encoder};
 
 use super::plot::{Band, Colors, CurveSet, Curves, Panel, RefLine};
 use super::runs::Group;
-use super::stats;
 
 /// A figure, its file stem and what the report page calls it.
 pub struct PaperFigure {
@@ -36,6 +35,9 @@ pub fn figures(groups: &[Group], colors: &Colors) -> Vec<PaperFigure> {
         })
         .collect()
 }
+
+/// What a panel says when the report has none of its experiments.
+const NO_RUNS: &str = "no runs of these in the report";
 
 /// The sensor-integration domains, in the paper's row order.
 const SENSOR_DOMAINS: [&str; 3] = ["pendulum", "cartpole-balance", "cartpole-swingup"];
@@ -143,15 +145,8 @@ fn share(groups: &[Group], colors: &Colors) -> Option<PaperFigure> {
     let mut panels = Vec::new();
     for (topic, field, what, y_desc) in ROWS {
         for env in &envs {
-            let sets: Vec<CurveSet> = [find(env, "rsac"), find(env, "rsac-share")]
-                .into_iter()
-                .flatten()
-                .map(|g| CurveSet {
-                    label: super::seeds_label(g),
-                    color: colors.of(&g.label),
-                    points: stats::curve(&g.runs, topic, field),
-                })
-                .collect();
+            let pair: Vec<&Group> = [find(env, "rsac"), find(env, "rsac-share")].into_iter().flatten().collect();
+            let sets = super::curve_sets(&pair, colors, topic, field);
             panels.push(Panel {
                 caption: format!("{env}: {what}"),
                 y_desc: y_desc.into(),
@@ -212,23 +207,16 @@ fn cells(groups: &[Group], colors: &Colors) -> Option<PaperFigure> {
 /// A panel of the evaluation return of `gs`, with `refs`; the groups' notes (one seed, runs
 /// that stop short) go to `notes`, prefixed with the env.
 fn return_panel(caption: String, gs: &[&Group], refs: Vec<RefLine>, colors: &Colors, notes: &mut Vec<String>) -> Panel {
-    let sets: Vec<CurveSet> = gs
-        .iter()
-        .map(|g| CurveSet {
-            label: super::seeds_label(g),
-            color: colors.of(&g.label),
-            points: stats::curve(&g.runs, "/eval", "eval_return_mean"),
-        })
-        .collect();
+    let sets = super::curve_sets(gs, colors, "/eval", "eval_return_mean");
     for (g, s) in gs.iter().zip(&sets) {
         notes
             .extend(g.notes().into_iter().chain(super::thinning_note(g, &s.points)).map(|n| format!("{}: {n}", g.env)));
     }
-    let empty = sets.is_empty().then(|| "no runs of these in the report".to_string());
+    let empty = sets.is_empty().then(|| NO_RUNS.to_string());
     Panel { caption, y_desc: "return".into(), sets, refs, y_range: None, empty }
 }
 
 fn success_panel(caption: String, sets: Vec<CurveSet>) -> Panel {
-    let empty = sets.is_empty().then(|| "no runs of these in the report".to_string());
+    let empty = sets.is_empty().then(|| NO_RUNS.to_string());
     Panel { caption, y_desc: "success rate".into(), sets, refs: vec![], y_range: Some((-0.05, 1.05)), empty }
 }
