@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use rocp_gpu::backend::cpu::CpuBackend;
 use rocp_gpu::metrics;
-use rocp_gpu::report::{self, pca::Pca, Options};
+use rocp_gpu::report::{self, pca::Pca, recording, Options};
 use rocp_gpu::train::{eval::eval_checkpoint, train, Config};
 
 fn tmp(name: &str) -> PathBuf {
@@ -229,6 +229,17 @@ fn report_over_real_runs() {
     has("paper_share", &["push-r-bump: return", "push-r-bump: Q1/Q2 correlation", "push-r-bump: mean Q1"]);
     has("paper_cells", &["pendulum-v", "rsac-gru (1 seed)"]);
     assert!(!svg_text["paper_cells.svg"].contains("pendulum-p"), "pendulum-p has no cell ablation");
+    // push-r-bump's memory picture marks each drawn episode's first touch of each bump, as the
+    // recording's states say (watermaze's has no such marks)
+    let rec = recording::read(&runs().join("push-r-bump/rsac/seed-0/eval.mcap")).unwrap();
+    let touches: usize = recording::pick_episodes(&rec, Options::new(&out).episodes)
+        .iter()
+        .map(|e| e.first_touches("push-r-bump").len())
+        .sum();
+    let mem = &svg_text["memory_push-r-bump_rsac_seed0_eval_layer1.svg"];
+    assert_eq!(mem.matches("\nbump 1\n").count() + mem.matches("\nbump 2\n").count(), 2 * touches, "two charts");
+    assert_eq!(mem.contains("triangle: first touch of a bump"), touches > 0);
+    assert!(!svg_text["memory_watermaze_rsac_seed0_eval-record_layer1.svg"].contains("first touch"));
 
     // the index is well-formed and every picture it shows exists
     let html = std::fs::read_to_string(out.join("index.html")).unwrap();

@@ -64,6 +64,9 @@ pub const INCREMENT: f64 = 0.001;
 pub const YIELD_TORQUE: f64 = SLIDE_FORCE * (Z_PIVOT - BUMP_BLOCK_H);
 
 const EPS: f64 = 1e-9;
+/// Clearance (m) under which [`Scene::touching`] counts the finger as touching a bump: the
+/// quasi-static solve leaves a resting finger within `EPS` of the surface.
+pub const TOUCH: f64 = 1e-4;
 /// Angular step of the finger sweeps (rad), refined by bisection.
 const DPHI: f64 = 0.01;
 
@@ -189,6 +192,20 @@ impl Scene {
     #[inline]
     fn clear(&self, phi: f64) -> bool {
         self.clearance(phi).0 >= -EPS
+    }
+
+    /// The scene of a full state `[pivot_y, phi, bump1, bump2, ...]` (`state()`'s layout).
+    pub fn from_state(state: &[f64]) -> Option<Scene> {
+        match *state {
+            [pivot, phi, b1, b2, .., stiffness] => Some(Scene { pivot, phi, bumps: [b1, b2], stiffness }),
+            _ => None,
+        }
+    }
+
+    /// Whether the finger touches bump 1 and bump 2 (clearance under `TOUCH`): the contact
+    /// events the paper marks on its memory figure.
+    pub fn touching(&self) -> [bool; 2] {
+        [0, 1].map(|i| self.contact_with(self.phi, i).dist - FINGER_RADIUS < TOUCH)
     }
 
     /// Tip y.

@@ -559,6 +559,46 @@ fn soft_finger_glides_and_deflects_stiff_finger_pushes() {
 }
 
 #[test]
+fn touching_is_contact_with_each_bump() {
+    // A soft finger sweeping right over bump 1 (at −0.1) and bump 2 (at 0.1): it touches one bump
+    // at a time, whenever it is deflected, and neither while it hangs free.
+    let mut sc = scene(-0.3, [-0.1, 0.1], bumps::LOW_STIFFNESS);
+    assert_eq!(sc.touching(), [false, false]);
+    let mut first = [None; 2];
+    for _ in 0..600 {
+        sc.do_move(0.001);
+        let t = sc.touching();
+        assert!(!(t[0] && t[1]), "both at {}", sc.pivot);
+        if sc.phi != 0.0 {
+            assert!(t[0] || t[1], "deflected without contact at {}", sc.pivot);
+        }
+        for i in 0..2 {
+            if t[i] && first[i].is_none() {
+                first[i] = Some(sc.pivot);
+            }
+        }
+    }
+    assert_eq!(sc.touching(), [false, false], "hanging free past both bumps: {sc:?}");
+    // Contact starts 0.0225 left of each bump's centre (first touch at the next 1 mm increment).
+    for (i, b) in [-0.1, 0.1].into_iter().enumerate() {
+        let at = first[i].unwrap_or_else(|| panic!("bump {} never touched", i + 1));
+        assert!((at - (b - 0.0225)).abs() < 1.5e-3, "bump {}: first touch at {at}", i + 1);
+    }
+    // A stiff finger pushing bump 1 touches it all along.
+    let mut sc = scene(0.0, [0.1, 0.3], bumps::HIGH_STIFFNESS);
+    sc.do_move(0.12);
+    assert!(sc.bumps[0] > 0.1 && sc.touching() == [true, false]);
+    // The scene reads back from the env's full state.
+    let mut env = push_env(2, 1);
+    env.reset(None);
+    for _ in 0..5 {
+        assert_eq!(Scene::from_state(&env.state()), Some(*env.scene()));
+        env.step(&[1.0, -1.0]).unwrap();
+    }
+    assert_eq!(Scene::from_state(&[0.0, 0.0, 0.1]), None);
+}
+
+#[test]
 fn yield_threshold_is_about_0_027() {
     assert!((bumps::YIELD_TORQUE - 0.02744).abs() < 1e-5);
     for (s, moves) in [(0.0270, false), (0.0274, false), (0.0275, true), (0.0280, true)] {

@@ -483,13 +483,15 @@ fn recordings(
                             Some(c) => format!("case {c}, {}", if ep.success() { "success" } else { "no success" }),
                             None => format!("episode {}: return {:.2}", ep.index, ep.episode_return()),
                         };
-                        eps.push((label, states));
+                        let events =
+                            ep.first_touches(&rec.env).into_iter().map(|(k, b)| (k, format!("bump {b}"))).collect();
+                        eps.push(plot::MemoryEpisode { label, states, events });
                     }
                 }
                 if eps.is_empty() {
                     continue;
                 }
-                let all: Vec<Vec<f64>> = eps.iter().flat_map(|(_, s)| s.iter().cloned()).collect();
+                let all: Vec<Vec<f64>> = eps.iter().flat_map(|e| e.states.iter().cloned()).collect();
                 let dim = all[0].len();
                 let pca = pca::Pca::fit(&all, 3);
                 let mut notes = file_notes.clone();

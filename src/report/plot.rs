@@ -466,9 +466,18 @@ impl Figure for Cost {
 pub struct Memory {
     pub title: String,
     pub pca: Pca,
-    /// Legend label and states (already in the original space) per episode.
-    pub episodes: Vec<(String, Vec<Vec<f64>>)>,
+    pub episodes: Vec<MemoryEpisode>,
     pub notes: Vec<String>,
+}
+
+/// One episode's line in a [`Memory`] picture.
+pub struct MemoryEpisode {
+    /// Legend label.
+    pub label: String,
+    /// Memory states per step, in the original space.
+    pub states: Vec<Vec<f64>>,
+    /// Marked steps (index into `states`) and their labels: push-r-bump's first touch of each bump.
+    pub events: Vec<(usize, String)>,
 }
 
 impl Figure for Memory {
@@ -487,8 +496,9 @@ impl Figure for Memory {
         let proj: Vec<Vec<Vec<f64>>> = self
             .episodes
             .iter()
-            .map(|(_, s)| {
-                s.iter()
+            .map(|e| {
+                e.states
+                    .iter()
                     .map(|x| {
                         let mut p = self.pca.project(x);
                         p.resize(3, 0.0);
@@ -526,11 +536,18 @@ impl Figure for Memory {
             let c = color(i);
             let pts: Vec<(f64, f64, f64)> = ps.iter().map(|p| (p[0], p[1], p[2])).collect();
             c3.draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))?
-                .label(self.episodes[i].0.clone())
+                .label(self.episodes[i].label.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
             if let (Some(&a), Some(&b)) = (pts.first(), pts.last()) {
                 c3.draw_series([Circle::new(a, 5, c.filled())])?;
                 c3.draw_series([Cross::new(b, 6, c.stroke_width(2))])?;
+            }
+            for (k, text) in &self.episodes[i].events {
+                let Some(&p) = pts.get(*k) else { continue };
+                // A triangle on the line, its label beside it (offsets in pixels).
+                c3.draw_series([EmptyElement::at(p)
+                    + TriangleMarker::new((0, 0), 8, c.filled())
+                    + Text::new(text.clone(), (7, -16), (FONT, 14).into_font().color(&c))])?;
             }
         }
         c3.configure_series_labels()
@@ -540,8 +557,13 @@ impl Figure for Memory {
             .position(SeriesLabelPosition::UpperLeft)
             .draw()?;
 
+        let marks = if self.episodes.iter().any(|e| !e.events.is_empty()) {
+            "circle: start, cross: end, triangle: first touch of a bump"
+        } else {
+            "circle: start, cross: end"
+        };
         let mut c2 = ChartBuilder::on(&right)
-            .caption("first two components (circle: start, cross: end)", (FONT, 16))
+            .caption(format!("first two components ({marks})"), (FONT, 16))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(60)
@@ -563,6 +585,13 @@ impl Figure for Memory {
             if let (Some(&a), Some(&b)) = (pts.first(), pts.last()) {
                 c2.draw_series([Circle::new(a, 6, c.filled())])?;
                 c2.draw_series([Cross::new(b, 7, c.stroke_width(3))])?;
+            }
+            for (k, text) in &self.episodes[i].events {
+                let Some(&p) = pts.get(*k) else { continue };
+                // A triangle on the line, its label beside it (offsets in pixels).
+                c2.draw_series([EmptyElement::at(p)
+                    + TriangleMarker::new((0, 0), 8, c.filled())
+                    + Text::new(text.clone(), (7, -16), (FONT, 14).into_font().color(&c))])?;
             }
         }
         Ok(())

@@ -51,6 +51,26 @@ impl RecEpisode {
         self.steps.first().and_then(|s| s.state.get(i)).map(|c| c.round() as i64)
     }
 
+    /// push-r-bump: the first step at which the finger touches each bump, in order (the contact
+    /// events the paper marks on its memory figure), as (step, bump number 1 or 2).
+    pub fn first_touches(&self, env: &str) -> Vec<(usize, usize)> {
+        if env != "push-r-bump" {
+            return Vec::new();
+        }
+        let mut first = [None; 2];
+        for (k, s) in self.steps.iter().enumerate() {
+            let Some(scene) = rocp_envs::bumps::Scene::from_state(&s.state) else { break };
+            for (i, t) in scene.touching().into_iter().enumerate() {
+                if t && first[i].is_none() {
+                    first[i] = Some(k);
+                }
+            }
+        }
+        let mut out: Vec<(usize, usize)> = (0..2).filter_map(|i| first[i].map(|k| (k, i + 1))).collect();
+        out.sort();
+        out
+    }
+
     /// As envs' [`EpisodeRecord`], for its pictures, and whether the final state was recorded
     /// (older recordings and cut-off episodes lack it: the last state is then repeated).
     pub fn to_record(&self, env: &str) -> (EpisodeRecord, bool) {
@@ -178,4 +198,36 @@ pub fn memory(ep: &RecEpisode, layer: usize) -> Option<(Vec<Vec<f64>>, &'static 
     let states: Option<Vec<Vec<f64>>> = ep.steps.iter().map(pick).collect();
     let states = states.filter(|s| s.iter().all(|v| !v.is_empty() && v.len() == s[0].len()))?;
     Some((states, if use_c { "cell state c" } else { "hidden state h" }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rocp_envs::bumps::{PushRBump, Scene};
+
+    #[test]
+    fn first_touches_are_the_first_contact_with_each_bump() {
+        let spec = rocp_envs::registry().iter().find(|s| s.id == "push-r-bump").unwrap();
+        let mut pol = rocp_envs::scripted_policy("push-r-bump").unwrap();
+        for case in 1..=3 {
+            let mut env = PushRBump::new(spec, 0);
+            env.force_case(Some(case));
+            let rec = rocp_envs::run_episode(&mut env, pol.as_mut(), Some(0)).unwrap();
+            let steps = rec.states.iter().map(|s| RecStep { state: s.clone(), ..Default::default() }).collect();
+            let ep = RecEpisode { index: 0, steps };
+            let touches = ep.first_touches("push-r-bump");
+            // The scripted scan locates both bumps (by touching them) before it pushes.
+            assert_eq!(
+                touches.iter().map(|t| t.1).collect::<std::collections::BTreeSet<_>>().len(),
+                2,
+                "case {case}: {touches:?}"
+            );
+            assert!(touches[0].0 <= touches[1].0, "in order: {touches:?}");
+            for &(k, b) in &touches {
+                let touching = |k: usize| Scene::from_state(&rec.states[k]).unwrap().touching()[b - 1];
+                assert!(touching(k) && (0..k).all(|j| !touching(j)), "case {case}: bump {b} at step {k}");
+            }
+            assert!(ep.first_touches("pendulum").is_empty());
+        }
+    }
 }
