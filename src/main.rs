@@ -416,11 +416,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let f = |r: rocp_gpu::train::eval::EvalSummary| {
                 let n = r.returns.len().max(1) as f64;
                 for (i, (ret, len)) in r.returns.iter().zip(&r.lengths).enumerate() {
-                    println!("episode {i}: return {ret:.3}, {len} steps");
+                    let case = r.cases[i].map(|c| format!(", case {c}")).unwrap_or_default();
+                    let ok = match r.success[i] {
+                        Some(true) => ", success",
+                        Some(false) => ", no success",
+                        None => "",
+                    };
+                    println!("episode {i}: return {ret:.3}, {len} steps{case}{ok}");
                 }
                 println!("mean return {:.3} over {} episodes", r.returns.iter().sum::<f64>() / n, r.returns.len());
                 if let Some(s) = r.successes {
-                    println!("success rate {:.2}", s as f64 / n);
+                    let by_case: Vec<String> =
+                        r.success_by_case().iter().map(|(c, k, n)| format!("case {c}: {k}/{n}")).collect();
+                    let by_case = if by_case.is_empty() { String::new() } else { format!(" ({})", by_case.join(", ")) };
+                    println!("success rate {:.2}{by_case}", s as f64 / n);
                 }
             };
             let rec = record.as_deref();

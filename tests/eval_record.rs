@@ -30,6 +30,7 @@ fn eval_record_round_trip() {
     // the same seed gives the same episodes
     let again = eval_checkpoint(&be, &dir, 3, 7, None).unwrap();
     assert_eq!(r.returns, again.returns);
+    assert!(r.cases.iter().all(|c| c.is_none()) && r.success_by_case().is_empty(), "watermaze has no cases");
 
     let bytes = std::fs::read(&rec).unwrap();
     let msgs: Vec<serde_json::Value> =
@@ -76,5 +77,46 @@ fn eval_record_round_trip() {
     assert_eq!(h["2.weight"], [16, 16]);
     assert_eq!(h["4.weight"], [4, 16]);
     assert_eq!(h["4.bias"], [4]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn eval_reports_push_r_bump_cases_and_successes() {
+    let dir = std::env::temp_dir().join(format!("rocp-eval-prb-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let sets: Vec<String> = [
+        "steps=300",
+        "warmup_steps=100",
+        "eval_every=300",
+        "eval_episodes=1",
+        "mlp_hidden=[8,8]",
+        "rnn_hidden=4",
+        "rnn_layers=1",
+        "batch_size=2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let cfg = Config::resolve(Some("rtd3"), Some("push-r-bump"), None, &sets).unwrap();
+    let be = CpuBackend::<f32>::new();
+    train(&be, &cfg, Some(&dir), false).unwrap();
+    let rec = dir.join("eval.mcap");
+    let r = eval_checkpoint(&be, &dir, 12, 0, Some(&rec)).unwrap();
+    // each episode's case and success are the recording's
+    let bytes = std::fs::read(&rec).unwrap();
+    let msgs: Vec<serde_json::Value> =
+        mcap::MessageStream::new(&bytes).unwrap().map(|m| serde_json::from_slice(&m.unwrap().data).unwrap()).collect();
+    for ep in 0..12 {
+        let steps: Vec<&serde_json::Value> = msgs.iter().filter(|m| m["episode"] == ep).collect();
+        let case = steps[0]["state"][6].as_f64().unwrap() as i64;
+        assert!((1..=3).contains(&case));
+        assert_eq!(r.cases[ep], Some(case), "episode {ep}");
+        let ok = steps.iter().any(|m| m["success"].as_bool().unwrap());
+        assert_eq!(r.success[ep], Some(ok), "episode {ep}");
+    }
+    let by_case = r.success_by_case();
+    assert!(by_case.windows(2).all(|w| w[0].0 < w[1].0), "{by_case:?}");
+    assert_eq!(by_case.iter().map(|c| c.2).sum::<usize>(), 12);
+    assert_eq!(Some(by_case.iter().map(|c| c.1).sum::<usize>()), r.successes);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -25,6 +25,25 @@ pub struct EvalSummary {
     pub returns: Vec<f64>,
     pub lengths: Vec<usize>,
     pub successes: Option<usize>,
+    /// Per episode: whether it succeeded (envs with a success signal) and its case (envs whose
+    /// state names a `case`: push-r-bump).
+    pub success: Vec<Option<bool>>,
+    pub cases: Vec<Option<i64>>,
+}
+
+impl EvalSummary {
+    /// Successes and episodes per case, in case order (empty without cases or successes).
+    pub fn success_by_case(&self) -> Vec<(i64, usize, usize)> {
+        let mut by = BTreeMap::<i64, (usize, usize)>::new();
+        for (c, ok) in self.cases.iter().zip(&self.success) {
+            if let (Some(c), Some(ok)) = (c, ok) {
+                let e = by.entry(*c).or_default();
+                e.0 += *ok as usize;
+                e.1 += 1;
+            }
+        }
+        by.into_iter().map(|(c, (k, n))| (c, k, n)).collect()
+    }
 }
 
 const SCHEMA: &str = r#"{"type":"object","properties":{"episode":{"type":"number"},"t":{"type":"number"},"obs":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"reward":{"type":"number"},"terminated":{"type":"boolean"},"truncated":{"type":"boolean"},"success":{"type":"boolean"},"state":{"type":"array","items":{"type":"number"}},"next_obs":{"type":"array","items":{"type":"number"}},"next_state":{"type":"array","items":{"type":"number"}},"final_pos":{"type":"array","items":{"type":"number"}},"h":{"type":"array","items":{"type":"array","items":{"type":"number"}}},"c":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}"#;
@@ -82,6 +101,8 @@ pub fn eval_checkpoint<B: Backend>(
     };
     let mut policy = Acting::new(be, &agent, 0, cfg.acting_device);
     let (mut returns, mut lengths, mut succ, mut has_succ) = (vec![], vec![], 0, false);
+    let (mut success, mut cases) = (vec![], vec![]);
+    let case_at = env.state_names().iter().position(|n| *n == "case");
     let mut seq = 0u32;
     let recording = writer.is_some();
     for ep in 0..episodes {
@@ -124,11 +145,13 @@ pub fn eval_checkpoint<B: Backend>(
             eval_episode(be, &mut agent, &mut policy, env.as_mut(), seed, recording.then_some(&mut record))?;
         has_succ |= ok.is_some();
         succ += ok.unwrap_or(false) as usize;
+        success.push(ok);
+        cases.push(case_at.and_then(|i| env.state().get(i).map(|c| c.round() as i64)));
         returns.push(ret);
         lengths.push(t);
     }
     if let Some((mut w, _)) = writer {
         w.finish()?;
     }
-    Ok(EvalSummary { returns, lengths, successes: has_succ.then_some(succ) })
+    Ok(EvalSummary { returns, lengths, successes: has_succ.then_some(succ), success, cases })
 }
