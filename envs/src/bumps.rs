@@ -194,10 +194,10 @@ impl Scene {
         self.clearance(phi).0 >= -EPS
     }
 
-    /// The scene of a full state `[pivot_y, phi, bump1, bump2, ...]` (`state()`'s layout).
+    /// The scene of a full state (`state()`'s layout, 8 values), `None` for any other length.
     pub fn from_state(state: &[f64]) -> Option<Scene> {
         match *state {
-            [pivot, phi, b1, b2, .., stiffness] => Some(Scene { pivot, phi, bumps: [b1, b2], stiffness }),
+            [pivot, phi, b1, b2, _, _, _, stiffness] => Some(Scene { pivot, phi, bumps: [b1, b2], stiffness }),
             _ => None,
         }
     }
