@@ -281,6 +281,17 @@ fn report_over_real_runs() {
     assert_eq!(csv(&out.join("cost.csv")).len(), 6);
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(md.contains("| push-r-bump | rsac-share | 0, 1 | 300 |"), "{md}");
+    // the recordings' table: push-r-bump's success per case as `eval` counted it (the same
+    // seed replays the same 8 episodes), watermaze with no success column
+    let e = eval_checkpoint(&CpuBackend::<f32>::new(), &root.join("push-r-bump/rsac/seed-0"), 8, 0, None).unwrap();
+    let by_case: Vec<String> = e.success_by_case().iter().map(|(c, k, n)| format!("{c}: {k}/{n}")).collect();
+    let mean = e.returns.iter().sum::<f64>() / 8.0;
+    let rate = e.successes.unwrap() as f64 / 8.0;
+    let want =
+        format!("| push-r-bump | rsac | 0 | eval.mcap | 300 | 8 | {mean:.3} | {rate:.2} | {} |", by_case.join(", "));
+    assert!(md.contains(&want), "{want} not in {md}");
+    assert_eq!(by_case.len(), 3, "all three cases in 8 episodes");
+    assert!(md.contains("| watermaze | rsac | 0 | eval-record.mcap | 400 | 2 |") && md.contains("| - | - |\n"), "{md}");
 }
 
 #[test]

@@ -275,8 +275,11 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
             gs.into_iter().map(move |g| stats::return_row(g, &budgets)).collect::<Vec<_>>()
         })
         .collect();
+
+    // ---- trajectories and memory, from evaluation recordings
+    let (traj, memory, rec_rows) = recordings(&groups, opts, &mut files, &mut warnings)?;
     for (name, text) in [
-        ("tables.md", stats::tables_md(&rows, &cost)),
+        ("tables.md", stats::tables_md(&rows, &cost, &rec_rows)),
         ("returns.csv", stats::returns_csv(&rows)),
         ("returns_at_budgets.csv", stats::budgets_csv(&rows)),
         ("cost.csv", stats::cost_csv(&cost)),
@@ -285,9 +288,6 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
         files.push(p);
     }
-
-    // ---- trajectories and memory, from evaluation recordings
-    let (traj, memory) = recordings(&groups, opts, &mut files, &mut warnings)?;
     sections.push(html::Section {
         title: "Trajectories".into(),
         intro: "Episodes of evaluation recordings (rocp-gpu eval --record) found in the run directories.".into(),
@@ -394,14 +394,15 @@ fn state_references(groups: &[Group], full: &str, notes: &mut Vec<String>) -> Ve
         .collect()
 }
 
-/// Trajectory and memory pictures of every recording in the groups' run directories.
+/// Trajectory and memory pictures of every recording in the groups' run directories, and each
+/// recording's summary row.
 fn recordings(
     groups: &[Group],
     opts: &Options,
     files: &mut Vec<PathBuf>,
     warnings: &mut Vec<String>,
-) -> Result<(Vec<html::Entry>, Vec<html::Entry>)> {
-    let (mut traj, mut memory) = (Vec::new(), Vec::new());
+) -> Result<(Vec<html::Entry>, Vec<html::Entry>, Vec<stats::RecordingRow>)> {
+    let (mut traj, mut memory, mut rows) = (Vec::new(), Vec::new(), Vec::new());
     for g in groups {
         for run in &g.runs {
             for path in &run.recordings {
@@ -416,6 +417,7 @@ fn recordings(
                     warnings.push(format!("skipped recording {}: no steps recorded", path.display()));
                     continue;
                 }
+                rows.push(stats::RecordingRow::new(&g.label, run.seed, &rec));
                 let rec_name = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
                 let base = file_stem(&format!("{}_{}_seed{}_{}", rec.env, g.label, run.seed, rec_name));
                 let at = rec.checkpoint_step.map(|s| format!(", checkpoint at step {s}")).unwrap_or_default();
@@ -512,5 +514,5 @@ fn recordings(
             }
         }
     }
-    Ok((traj, memory))
+    Ok((traj, memory, rows))
 }

@@ -271,9 +271,47 @@ pub fn cost_csv(rows: &[CostRow]) -> String {
     s
 }
 
+/// One evaluation recording (`eval --record`) summed up: its episodes' mean return and, where the
+/// env has a success signal, the success rate (per case for push-r-bump).
+#[derive(Clone, Debug)]
+pub struct RecordingRow {
+    pub env: String,
+    pub label: String,
+    pub seed: u64,
+    pub file: String,
+    pub checkpoint_step: Option<u64>,
+    pub episodes: usize,
+    pub mean_return: f64,
+    /// Successful episodes (envs with a success signal).
+    pub successes: Option<usize>,
+    /// (case, successes, episodes) per case (push-r-bump).
+    pub by_case: Vec<(i64, usize, usize)>,
+}
+
+impl RecordingRow {
+    pub fn new(label: &str, seed: u64, rec: &super::recording::Recording) -> RecordingRow {
+        let eps = &rec.episodes;
+        let has_success = rec.env == "push-r-bump";
+        let by_case = crate::train::eval::success_by_case(
+            eps.iter().map(|e| (e.case(&rec.state_names), has_success.then(|| e.success()))),
+        );
+        RecordingRow {
+            env: rec.env.clone(),
+            label: label.to_string(),
+            seed,
+            file: rec.path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
+            checkpoint_step: rec.checkpoint_step,
+            episodes: eps.len(),
+            mean_return: eps.iter().map(|e| e.episode_return()).sum::<f64>() / eps.len().max(1) as f64,
+            successes: has_success.then(|| eps.iter().filter(|e| e.success()).count()),
+            by_case,
+        }
+    }
+}
+
 /// The Markdown tables: final and best returns, returns at budgets (one table per env, as the
-/// budgets differ between envs), cost.
-pub fn tables_md(rows: &[ReturnRow], cost: &[CostRow]) -> String {
+/// budgets differ between envs), cost, and the evaluation recordings.
+pub fn tables_md(rows: &[ReturnRow], cost: &[CostRow], recordings: &[RecordingRow]) -> String {
     let mut s = String::from("# Evaluation returns\n\n");
     s += "Mean [min, max] over seeds of each seed's evaluation return (`eval_return_mean`): its last \
           evaluation (final) and its best one. * marks an experiment with a seed whose records stop \
@@ -336,6 +374,30 @@ pub fn tables_md(rows: &[ReturnRow], cost: &[CostRow]) -> String {
             fmt_over(&c.s_per_1000_steps),
             md(&c.devices.join("; "))
         );
+    }
+    if !recordings.is_empty() {
+        s += "\n# Evaluation recordings\n\nThe recordings (`rocp-gpu eval --record`) in the run directories: \
+              the checkpoint they ran, their episodes' mean return and, for push-r-bump, the success \
+              rate overall and per case (successes / episodes).\n\n";
+        s += "| env | algorithm | seed | file | checkpoint step | episodes | mean return | success | per case |\n\
+              |---|---|---|---|---|---|---|---|---|\n";
+        for r in recordings {
+            let ok = r.successes.map(|k| format!("{:.2}", k as f64 / r.episodes.max(1) as f64));
+            let by_case: Vec<String> = r.by_case.iter().map(|(c, k, n)| format!("{c}: {k}/{n}")).collect();
+            let ok = ok.unwrap_or_else(|| "-".into());
+            let by_case = if by_case.is_empty() { "-".into() } else { by_case.join(", ") };
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {:.3} | {ok} | {by_case} |",
+                md(&r.env),
+                md(&r.label),
+                r.seed,
+                md(&r.file),
+                r.checkpoint_step.map(|k| k.to_string()).unwrap_or_else(|| "-".into()),
+                r.episodes,
+                r.mean_return
+            );
+        }
     }
     s
 }

@@ -34,16 +34,22 @@ pub struct EvalSummary {
 impl EvalSummary {
     /// Successes and episodes per case, in case order (empty without cases or successes).
     pub fn success_by_case(&self) -> Vec<(i64, usize, usize)> {
-        let mut by = BTreeMap::<i64, (usize, usize)>::new();
-        for (c, ok) in self.cases.iter().zip(&self.success) {
-            if let (Some(c), Some(ok)) = (c, ok) {
-                let e = by.entry(*c).or_default();
-                e.0 += *ok as usize;
-                e.1 += 1;
-            }
-        }
-        by.into_iter().map(|(c, (k, n))| (c, k, n)).collect()
+        success_by_case(self.cases.iter().copied().zip(self.success.iter().copied()))
     }
+}
+
+/// (case, successes, episodes) per case, in case order, from each episode's case and success;
+/// episodes lacking either are left out.
+pub fn success_by_case(episodes: impl IntoIterator<Item = (Option<i64>, Option<bool>)>) -> Vec<(i64, usize, usize)> {
+    let mut by = BTreeMap::<i64, (usize, usize)>::new();
+    for (c, ok) in episodes {
+        if let (Some(c), Some(ok)) = (c, ok) {
+            let e = by.entry(c).or_default();
+            e.0 += ok as usize;
+            e.1 += 1;
+        }
+    }
+    by.into_iter().map(|(c, (k, n))| (c, k, n)).collect()
 }
 
 const SCHEMA: &str = r#"{"type":"object","properties":{"episode":{"type":"number"},"t":{"type":"number"},"obs":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"reward":{"type":"number"},"terminated":{"type":"boolean"},"truncated":{"type":"boolean"},"success":{"type":"boolean"},"state":{"type":"array","items":{"type":"number"}},"next_obs":{"type":"array","items":{"type":"number"}},"next_state":{"type":"array","items":{"type":"number"}},"final_pos":{"type":"array","items":{"type":"number"}},"h":{"type":"array","items":{"type":"array","items":{"type":"number"}}},"c":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}"#;
