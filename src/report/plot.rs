@@ -313,7 +313,12 @@ impl Curves {
 impl Figure for Curves {
     fn size(&self) -> (u32, u32) {
         let (r, c) = self.grid();
-        (self.panel_size.0 * c as u32, self.panel_size.1 * r as u32 + 40 + 19 * self.notes.len() as u32)
+        // wide enough for the title and the notes when there are few panels (about 11 and 7
+        // pixels per character at their font sizes)
+        let chars = |s: &String| s.chars().count() as u32;
+        let text = (11 * chars(&self.title)).max(self.notes.iter().map(|n| 7 * chars(n)).max().unwrap_or(0)) + 40;
+        let w = (self.panel_size.0 * c as u32).max(text);
+        (w, self.panel_size.1 * r as u32 + 40 + 19 * self.notes.len() as u32)
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult

@@ -14,9 +14,10 @@ use crate::metrics::{self, Message};
 use crate::train::Config;
 
 /// Config keys that do not change what is trained: runs differing only in these are seeds of one
-/// experiment (a killed run, a shorter budget or another device still belongs to it).
+/// experiment (a killed run, a shorter budget, another device or seeds batched otherwise, which
+/// trains the same bit for bit, still belongs to it).
 const RUN_KEYS: &[&str] =
-    &["algo", "env", "seed", "steps", "device", "eval_every", "eval_episodes", "checkpoint_every"];
+    &["algo", "env", "seed", "steps", "device", "eval_every", "eval_episodes", "checkpoint_every", "seed_layout"];
 
 /// One run directory, read.
 #[derive(Clone, Debug)]
