@@ -220,8 +220,9 @@ where
     DB::ErrorType: 'static,
 {
     let (x0, x1) = range_of(xs.iter().cloned(), 0.0, 1e-9);
+    // at least 0.02 tall: `tick` prints 3 decimals, so a flatter range would repeat its labels
     let (y0, y1) = y_range.unwrap_or_else(|| {
-        range_of(series.iter().flat_map(|s| s.ys.iter().cloned()).chain(guides.iter().map(|g| g.0)), 0.08, 1e-6)
+        range_of(series.iter().flat_map(|s| s.ys.iter().cloned()).chain(guides.iter().map(|g| g.0)), 0.08, 0.02)
     });
     let mut chart = ChartBuilder::on(area)
         .caption(caption, (FONT, 17))
