@@ -216,8 +216,10 @@ fn report_over_real_runs() {
         }
     };
     let none = "no runs of these in the report";
-    has("paper_sensor_integration", &["pendulum: DDPG, TD3, SAC (state)", "sac (2 seeds)", "rsac-gru (1 seed)", none]);
+    has("paper_sensor_integration", &["pendulum: DDPG, TD3, SAC (state)", "sac (2 seeds)", none]);
     has("paper_sensor_integration", &["pendulum-v", "sac-state on pendulum (final, 2 seeds)"]);
+    // table 1 has the LSTM agents only: pendulum-v's GRU run is table 4's
+    assert!(!svg_text["paper_sensor_integration.svg"].contains("rsac-gru"), "a cell ablation in table 1");
     let one_seed = "pendulum-p: rsac: 1 seed only (seed 0)";
     assert_eq!(svg_text["paper_sensor_integration.svg"].matches(one_seed).count(), 1, "notes: once each");
     assert!(!svg_text["paper_sensor_integration.svg"].contains("cartpole"), "rows only for domains with runs");

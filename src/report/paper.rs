@@ -44,6 +44,9 @@ const SENSOR_DOMAINS: [&str; 3] = ["pendulum", "cartpole-balance", "cartpole-swi
 
 fn sensor_integration(groups: &[Group], colors: &Colors) -> Option<PaperFigure> {
     let recurrent = |g: &Group| parse_algo(&g.algo).is_ok_and(|(_, e)| e != Encoder::None);
+    // the paper's six agents with their LSTM: RSAC-Share (table 3) and the other cells (table 4)
+    // have their own figures
+    let table1 = |g: &&Group| g.algo != "rsac-share" && cell(g) == "lstm";
     let mut panels = Vec::new();
     let mut notes = Vec::new();
     for base in SENSOR_DOMAINS {
@@ -52,7 +55,11 @@ fn sensor_integration(groups: &[Group], colors: &Colors) -> Option<PaperFigure> 
             continue;
         }
         let on = |env: &str, recurrent_agents: Option<bool>| -> Vec<&Group> {
-            groups.iter().filter(|g| g.env == env && recurrent_agents.is_none_or(|r| recurrent(g) == r)).collect()
+            groups
+                .iter()
+                .filter(table1)
+                .filter(|g| g.env == env && recurrent_agents.is_none_or(|r| recurrent(g) == r))
+                .collect()
         };
         // (caption, experiments, whether SAC on the state is drawn as the reference)
         let columns = [
@@ -171,8 +178,12 @@ fn share(groups: &[Group], colors: &Colors) -> Option<PaperFigure> {
     })
 }
 
+/// The experiment's summarizer cell (`lstm` unless its config sets another).
+fn cell(g: &Group) -> &str {
+    g.runs.first().and_then(|r| r.config.get("cell")).and_then(|c| c.as_str()).unwrap_or("lstm")
+}
+
 fn cells(groups: &[Group], colors: &Colors) -> Option<PaperFigure> {
-    let cell = |g: &Group| g.runs[0].config.get("cell").and_then(|c| c.as_str()).unwrap_or("lstm").to_string();
     let ablation = |g: &&Group| g.algo == "rsac" && !g.runs.is_empty();
     let mut envs: Vec<&str> =
         groups.iter().filter(ablation).filter(|g| cell(g) != "lstm").map(|g| g.env.as_str()).collect();
