@@ -75,7 +75,7 @@ impl RecEpisode {
     /// (older recordings and cut-off episodes lack it: the last state is then repeated).
     pub fn to_record(&self, env: &str) -> (EpisodeRecord, bool) {
         let mut rec = EpisodeRecord::default();
-        let has_success = env == "push-r-bump";
+        let has_success = has_success(env);
         for s in &self.steps {
             rec.obs.push(s.obs.clone());
             rec.states.push(s.state.clone());
@@ -94,6 +94,12 @@ impl RecEpisode {
         rec.success = has_success.then(|| self.success());
         (rec, whole)
     }
+}
+
+/// Whether the env's episodes succeed or not (push-r-bump's right push): recordings carry a
+/// `success` flag for every env, meaningful for this one only.
+pub fn has_success(env: &str) -> bool {
+    env == "push-r-bump"
 }
 
 #[derive(Clone, Debug)]

@@ -291,7 +291,7 @@ pub struct RecordingRow {
 impl RecordingRow {
     pub fn new(label: &str, seed: u64, rec: &super::recording::Recording) -> RecordingRow {
         let eps = &rec.episodes;
-        let has_success = rec.env == "push-r-bump";
+        let has_success = super::recording::has_success(&rec.env);
         let by_case = crate::train::eval::success_by_case(
             eps.iter().map(|e| (e.case(&rec.state_names), has_success.then(|| e.success()))),
         );

@@ -106,7 +106,7 @@ pub fn eval_checkpoint<B: Backend>(
         None => None,
     };
     let mut policy = Acting::new(be, &agent, 0, cfg.acting_device);
-    let (mut returns, mut lengths, mut succ, mut has_succ) = (vec![], vec![], 0, false);
+    let (mut returns, mut lengths) = (vec![], vec![]);
     let (mut success, mut cases) = (vec![], vec![]);
     let case_at = env.state_names().iter().position(|n| *n == "case");
     let mut seq = 0u32;
@@ -149,8 +149,6 @@ pub fn eval_checkpoint<B: Backend>(
         let seed = eval_seed(seed, u64::MAX, ep as u64);
         let (ret, t, ok) =
             eval_episode(be, &mut agent, &mut policy, env.as_mut(), seed, recording.then_some(&mut record))?;
-        has_succ |= ok.is_some();
-        succ += ok.unwrap_or(false) as usize;
         success.push(ok);
         cases.push(case_at.and_then(|i| env.state().get(i).map(|c| c.round() as i64)));
         returns.push(ret);
@@ -159,5 +157,6 @@ pub fn eval_checkpoint<B: Backend>(
     if let Some((mut w, _)) = writer {
         w.finish()?;
     }
-    Ok(EvalSummary { returns, lengths, successes: has_succ.then_some(succ), success, cases })
+    let successes = success.iter().any(|s| s.is_some()).then(|| success.iter().filter(|s| **s == Some(true)).count());
+    Ok(EvalSummary { returns, lengths, successes, success, cases })
 }
