@@ -177,7 +177,7 @@ fn report_over_real_runs() {
             assert!(out.join(format!("{s}.{ext}")).is_file(), "{s}.{ext} missing");
         }
     }
-    for f in ["index.html", "tables.md", "returns.csv", "returns_at_budgets.csv", "cost.csv"] {
+    for f in ["index.html", "tables.md", "returns.csv", "returns_at_budgets.csv", "scores.csv", "cost.csv"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     let names: Vec<String> =
@@ -279,9 +279,49 @@ fn report_over_real_runs() {
     };
     assert_over_seeds(&as_row(prb[1]), "v", &at(150));
     assert_over_seeds(&as_row(prb[3]), "v", &at(300));
+    // scores against full-state SAC: pendulum-p's RSAC and pendulum-v's GRU run against SAC on
+    // pendulum (no row for SAC itself, for push-r-bump, or for watermaze without watermaze-mdp),
+    // each measure against the same measure of SAC's seeds, random actions at 0
+    let rows = csv(&out.join("scores.csv"));
+    let got: Vec<(&str, &str)> = rows.iter().map(|r| (r["env"].as_str(), r["label"].as_str())).collect();
+    assert_eq!(got, [("pendulum-p", "rsac"), ("pendulum-v", "rsac-gru")]);
+    let random = rocp_envs::random_return("pendulum", report::stats::RANDOM_EPISODES).unwrap();
+    let sac = &evals[&("pendulum".into(), "sac".into())];
+    let three = |ev: &[(u64, f64)]| -> [f64; 3] {
+        let v: Vec<f64> = ev.iter().map(|e| e.1).collect();
+        let tail = &v[v.len().saturating_sub(10)..];
+        [
+            *v.last().unwrap(),
+            v.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+            tail.iter().sum::<f64>() / tail.len() as f64,
+        ]
+    };
+    for row in &rows {
+        let env = row["env"].as_str();
+        let ev = &evals[&(env.to_string(), "rsac".into())][0];
+        assert_eq!(num(row, "step"), ev.last().unwrap().0 as f64);
+        assert_eq!(num(row, "random"), random);
+        let mine = three(ev);
+        let theirs: Vec<f64> =
+            (0..3).map(|i| sac.iter().map(|s| three(s)[i]).sum::<f64>() / sac.len() as f64).collect();
+        // these untrained SACs may be worse than random: then there is no scale, and no score
+        let scaled = theirs.iter().all(|&r| r > random);
+        for (i, m) in ["final", "best", "last10"].iter().enumerate() {
+            assert_eq!(num(row, m), mine[i], "{env} {m}");
+            assert!((num(row, &format!("reference_{m}")) - theirs[i]).abs() < 1e-9 * theirs[i].abs(), "{row:?}");
+            let score = &row[&format!("{m}_score")];
+            if scaled {
+                let want = 100.0 * (mine[i] - random) / (theirs[i] - random);
+                assert!((num(row, &format!("{m}_score")) - want).abs() < 1e-9 * want.abs().max(1.0), "{row:?}");
+            } else {
+                assert_eq!(score, "", "{env} {m}: {row:?}");
+            }
+        }
+    }
     // cost: ms per update from /perf, one row per experiment
     assert_eq!(csv(&out.join("cost.csv")).len(), 6);
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(md.contains("# Against full-state SAC") && md.contains("| pendulum-p | rsac | sac on pendulum |"), "{md}");
     assert!(md.contains("| push-r-bump | rsac-share | 0, 1 | 300 |"), "{md}");
     // the recordings' table: push-r-bump's success per case as `eval` counted it (the same
     // seed replays the same 8 episodes), watermaze with no success column

@@ -39,7 +39,7 @@ pub mod render;
 mod rng;
 
 pub use bench::{bench_envs, bench_table, BenchRow};
-pub use policy::{random_policy, run_episode, scripted_policy, EpisodeRecord, Policy};
+pub use policy::{random_policy, random_return, run_episode, scripted_policy, EpisodeRecord, Policy};
 pub use render::{render_episode, render_record, RenderSummary};
 pub use rng::Rng;
 

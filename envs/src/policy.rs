@@ -164,3 +164,17 @@ pub fn run_episode(env: &mut dyn Env, policy: &mut dyn Policy, seed: Option<u64>
         }
     }
 }
+
+/// Mean return of uniformly random actions over `episodes` episodes of `id` (episode `s` resets
+/// with seed `s` and draws its actions from [`random_policy`] seeded `s`): the zero of the
+/// reports' scores against full-state SAC.
+pub fn random_return(id: &str, episodes: u64) -> Result<f64, EnvError> {
+    let mut env = crate::make(id, 0)?;
+    let dim = env.spec().act_dim;
+    let mut sum = 0.0;
+    for s in 0..episodes {
+        let mut pol = random_policy(dim, s);
+        sum += run_episode(env.as_mut(), pol.as_mut(), Some(s))?.episode_return;
+    }
+    Ok(sum / episodes.max(1) as f64)
+}

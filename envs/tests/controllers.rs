@@ -18,14 +18,7 @@ fn scripted_returns(id: &str, n: u64) -> (f64, f64) {
 }
 
 fn random_return(id: &str, n: u64) -> f64 {
-    let mut env = make(id, 0).unwrap();
-    let dim = env.spec().act_dim;
-    let mut sum = 0.0;
-    for s in 0..n {
-        let mut pol = random_policy(dim, s);
-        sum += run_episode(env.as_mut(), pol.as_mut(), Some(s)).unwrap().episode_return;
-    }
-    sum / n as f64
+    rocp_envs::random_return(id, n).unwrap()
 }
 
 #[test]

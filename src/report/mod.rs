@@ -25,7 +25,7 @@ pub mod recording;
 pub mod runs;
 pub mod stats;
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
@@ -276,11 +276,14 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         })
         .collect();
 
+    let scores = scores(&groups)?;
+
     // ---- trajectories and memory, from evaluation recordings
     let (traj, memory, rec_rows) = recordings(&groups, opts, &mut files, &mut warnings)?;
     for (name, text) in [
-        ("tables.md", stats::tables_md(&rows, &cost, &rec_rows)),
+        ("tables.md", stats::tables_md(&rows, &scores, &cost, &rec_rows)),
         ("returns.csv", stats::returns_csv(&rows)),
+        ("scores.csv", stats::scores_csv(&scores)),
         ("returns_at_budgets.csv", stats::budgets_csv(&rows)),
         ("cost.csv", stats::cost_csv(&cost)),
     ] {
@@ -310,6 +313,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
             ("tables.md", "tables.md"),
             ("returns.csv", "returns.csv"),
             ("returns_at_budgets.csv", "returns_at_budgets.csv"),
+            ("scores.csv", "scores.csv"),
             ("cost.csv", "cost.csv"),
         ],
     };
@@ -317,6 +321,27 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
     std::fs::write(&index, html::render(&page)).with_context(|| format!("writing {}", index.display()))?;
     files.push(index);
     Ok(Summary { runs: n_runs, experiments: groups.len(), files, warnings })
+}
+
+/// Every experiment that has a full-state SAC reference in the report, scored against it (the
+/// random returns computed here, once per reference env).
+fn scores(groups: &[Group]) -> Result<Vec<stats::ScoreRow>> {
+    let mut random: BTreeMap<String, f64> = BTreeMap::new();
+    let mut rows = Vec::new();
+    for g in groups {
+        let Some(reference) = stats::sac_reference(groups, g) else { continue };
+        let zero = match random.get(&reference.env) {
+            Some(&z) => z,
+            None => {
+                let z = rocp_envs::random_return(&reference.env, stats::RANDOM_EPISODES)
+                    .with_context(|| format!("random actions on {}", reference.env))?;
+                random.insert(reference.env.clone(), z);
+                z
+            }
+        };
+        rows.push(stats::score_row(g, reference, zero));
+    }
+    Ok(rows)
 }
 
 /// Where a curve's mean and band rest on fewer seeds than the experiment has (seeds that

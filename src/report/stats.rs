@@ -168,6 +168,115 @@ pub fn cost_row(g: &Group) -> CostRow {
     }
 }
 
+/// Evaluations averaged for a seed's "last 10" score (single evaluations of 5 episodes swing).
+pub const LAST_EVALS: usize = 10;
+
+/// Episodes of uniformly random actions behind a score's zero.
+pub const RANDOM_EPISODES: u64 = 20;
+
+/// A seed's final evaluation, its best and the mean of its last [`LAST_EVALS`], over its
+/// evaluations up to step `upto`; `None` without one.
+fn measures(ev: &[(u64, f64)], upto: u64) -> Option<[f64; 3]> {
+    let ev: Vec<f64> = ev.iter().filter(|(t, _)| *t <= upto).map(|(_, v)| *v).collect();
+    let tail = &ev[ev.len().saturating_sub(LAST_EVALS)..];
+    Some([
+        *ev.last()?,
+        ev.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+        tail.iter().sum::<f64>() / tail.len() as f64,
+    ])
+}
+
+/// One seed's returns beside the full-state SAC reference's at the same step.
+#[derive(Clone, Debug)]
+pub struct SeedScore {
+    pub seed: u64,
+    /// The seed's last evaluation step.
+    pub step: u64,
+    /// Final, best and last-[`LAST_EVALS`] mean evaluation return.
+    pub returns: [f64; 3],
+    /// The same three of the reference, each over its evaluations up to `step` and averaged over
+    /// its seeds that trained as far; `None` when none did.
+    pub reference: Option<[f64; 3]>,
+}
+
+/// One experiment scored against full-state SAC: `100 (R − random) / (SAC − random)`, each of
+/// final, best and last-10 return against the same measure of SAC up to the same step, so that
+/// uniformly random actions score 0 and the reference 100 (the paper reads its table 1 as
+/// "similar performance at convergence as SAC-state").
+#[derive(Clone, Debug)]
+pub struct ScoreRow {
+    pub env: String,
+    pub label: String,
+    pub algo: String,
+    pub variant: String,
+    pub reference_env: String,
+    pub reference_label: String,
+    /// Mean return of uniformly random actions on `reference_env`.
+    pub random: f64,
+    pub seeds: Vec<SeedScore>,
+}
+
+impl ScoreRow {
+    /// Each seed's (final, best, last-10) scores; `None` where the reference is too short (or
+    /// not above random).
+    pub fn scores(&self) -> Vec<Option<[f64; 3]>> {
+        let score = |v: f64, r: f64| 100.0 * (v - self.random) / (r - self.random);
+        // a reference no better than random actions gives no scale
+        let scaled = |r: &[f64; 3]| r.iter().all(|&x| x - self.random > 1e-9);
+        self.seeds
+            .iter()
+            .map(|s| s.reference.filter(scaled).map(|r| [0, 1, 2].map(|i| score(s.returns[i], r[i]))))
+            .collect()
+    }
+}
+
+/// The full-state SAC experiment `g` is compared with: SAC on the env itself for a full-state
+/// env, on its full-state version for a partially observed one (none for push-r-bump), the
+/// paper's configuration first; `None` for that experiment itself or when the report has none.
+pub fn sac_reference<'a>(groups: &'a [Group], g: &Group) -> Option<&'a Group> {
+    let full = super::runs::full_state_of(&g.env).unwrap_or(&g.env);
+    if g.env == full && g.algo == "sac" {
+        return None;
+    }
+    groups.iter().filter(|r| r.env == full && r.algo == "sac").min_by_key(|r| !r.variant.is_empty())
+}
+
+/// `g` against `reference`, whose env's random return is `random`.
+pub fn score_row(g: &Group, reference: &Group, random: f64) -> ScoreRow {
+    let ref_evals: Vec<Vec<(u64, f64)>> =
+        reference.runs.iter().map(|r| r.series("/eval", "eval_return_mean")).collect();
+    let seeds = g
+        .runs
+        .iter()
+        .filter_map(|r| {
+            let ev = r.series("/eval", "eval_return_mean");
+            let step = ev.iter().map(|(t, _)| *t).max()?;
+            let at: Vec<[f64; 3]> = ref_evals
+                .iter()
+                .filter(|s| s.iter().any(|(t, _)| *t >= step))
+                .filter_map(|s| measures(s, step))
+                .collect();
+            let n = at.len() as f64;
+            Some(SeedScore {
+                seed: r.seed,
+                step,
+                returns: measures(&ev, step)?,
+                reference: (!at.is_empty()).then(|| [0, 1, 2].map(|i| at.iter().map(|m| m[i]).sum::<f64>() / n)),
+            })
+        })
+        .collect();
+    ScoreRow {
+        env: g.env.clone(),
+        label: g.label.clone(),
+        algo: g.algo.clone(),
+        variant: g.variant.clone(),
+        reference_env: reference.env.clone(),
+        reference_label: reference.label.clone(),
+        random,
+        seeds,
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Formatting. CSV numbers are Rust's shortest round-trip form (the values in the MCAP files,
 // exactly); Markdown rounds for reading.
@@ -271,6 +380,35 @@ pub fn cost_csv(rows: &[CostRow]) -> String {
     s
 }
 
+pub fn scores_csv(rows: &[ScoreRow]) -> String {
+    let mut s = String::from(
+        "env,algo,variant,label,seed,step,reference_env,reference_label,random,final,best,last10,\
+         reference_final,reference_best,reference_last10,final_score,best_score,last10_score\n",
+    );
+    let join = |v: Option<[f64; 3]>| v.map(|v| v.map(|x| x.to_string()).join(",")).unwrap_or_else(|| ",,".into());
+    for r in rows {
+        for (sd, sc) in r.seeds.iter().zip(r.scores()) {
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{},{},{},{}",
+                csv_field(&r.env),
+                csv_field(&r.algo),
+                csv_field(&r.variant),
+                csv_field(&r.label),
+                sd.seed,
+                sd.step,
+                csv_field(&r.reference_env),
+                csv_field(&r.reference_label),
+                r.random,
+                join(Some(sd.returns)),
+                join(sd.reference),
+                join(sc)
+            );
+        }
+    }
+    s
+}
+
 /// One evaluation recording (`eval --record`) summed up: its episodes' mean return and, where the
 /// env has a success signal, the success rate (per case for push-r-bump).
 #[derive(Clone, Debug)]
@@ -311,7 +449,7 @@ impl RecordingRow {
 
 /// The Markdown tables: final and best returns, returns at budgets (one table per env, as the
 /// budgets differ between envs), cost, and the evaluation recordings.
-pub fn tables_md(rows: &[ReturnRow], cost: &[CostRow], recordings: &[RecordingRow]) -> String {
+pub fn tables_md(rows: &[ReturnRow], scores: &[ScoreRow], cost: &[CostRow], recordings: &[RecordingRow]) -> String {
     let mut s = String::from("# Evaluation returns\n\n");
     s += "Mean [min, max] over seeds of each seed's evaluation return (`eval_return_mean`): its last \
           evaluation (final) and its best one. * marks an experiment with a seed whose records stop \
@@ -360,6 +498,9 @@ pub fn tables_md(rows: &[ReturnRow], cost: &[CostRow], recordings: &[RecordingRo
             s += "\n";
         }
     }
+    if !scores.is_empty() {
+        s += &scores_md(scores);
+    }
     s += "\n# Cost\n\nMean [min, max] over seeds: milliseconds per gradient update (the `/perf` channel's \
           windows), and wall-clock seconds per 1000 environment steps over the whole run (warm-up, \
           updates and evaluations included).\n\n";
@@ -400,4 +541,130 @@ pub fn tables_md(rows: &[ReturnRow], cost: &[CostRow], recordings: &[RecordingRo
         }
     }
     s
+}
+
+/// The scores' table: per seed, as in the paper's "3 of 3 seeds" reading of table 1.
+fn scores_md(rows: &[ScoreRow]) -> String {
+    let mut s = format!(
+        "\n# Against full-state SAC\n\nEach seed's final evaluation, best evaluation and the mean of its last \
+         {LAST_EVALS} evaluations, scored `100 (R − random) / (SAC − random)`: uniformly random actions \
+         (mean of {RANDOM_EPISODES} episodes) score 0, and the same measure of the full-state SAC experiment, \
+         over its evaluations up to the seed's last step and averaged over its seeds, scores 100. Seeds in \
+         order, `/` between them; the last column counts seeds at 90 or more.\n\n"
+    );
+    s += "| env | algorithm | reference | random | steps | final | best | last 10 | ≥ 90: final, last 10 |\n\
+          |---|---|---|---|---|---|---|---|---|\n";
+    for r in rows {
+        let scores = r.scores();
+        let col = |i: usize| -> String {
+            let v: Vec<String> =
+                scores.iter().map(|sc| sc.map(|v| format!("{:.0}", v[i])).unwrap_or("–".into())).collect();
+            v.join(" / ")
+        };
+        let count = |i: usize| scores.iter().filter(|sc| sc.is_some_and(|v| v[i] >= 90.0)).count();
+        let mut steps: Vec<u64> = r.seeds.iter().map(|sd| sd.step).collect();
+        steps.dedup();
+        let steps: Vec<String> = steps.iter().map(|s| s.to_string()).collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} on {} | {} | {} | {} | {} | {} | {} of {n}, {} of {n} |",
+            md(&r.env),
+            md(&r.label),
+            md(&r.reference_label),
+            md(&r.reference_env),
+            fmt_num(r.random),
+            steps.join(" / "),
+            col(0),
+            col(1),
+            col(2),
+            count(0),
+            count(2),
+            n = scores.len()
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::Message;
+
+    /// A run whose evaluations are `evals` (step, return).
+    fn run(env: &str, algo: &str, seed: u64, evals: &[(u64, f64)]) -> Run {
+        let msgs = evals
+            .iter()
+            .map(|&(step, v)| {
+                let fields = serde_json::json!({ "step": step, "eval_return_mean": v });
+                Message { topic: "/eval".into(), fields: fields.as_object().unwrap().clone() }
+            })
+            .collect();
+        Run {
+            dir: Default::default(),
+            algo: algo.into(),
+            env: env.into(),
+            seed,
+            device: "cpu".into(),
+            config: Default::default(),
+            budget: None,
+            complete: true,
+            msgs,
+            recordings: vec![],
+        }
+    }
+
+    fn group(env: &str, algo: &str, variant: &str, runs: Vec<Run>) -> Group {
+        Group { env: env.into(), algo: algo.into(), variant: variant.into(), label: algo.into(), runs }
+    }
+
+    #[test]
+    fn scores_use_the_same_measure_of_sac_up_to_the_same_step() {
+        // SAC on pendulum: seed 0 to step 3000, seed 1 to step 2000 only
+        let sac0 = [(1000, -400.0), (2000, -200.0), (3000, -300.0)];
+        let sac1 = [(1000, -600.0), (2000, -100.0)];
+        let groups = vec![
+            group("pendulum", "sac", "lr=0.001", vec![run("pendulum", "sac", 0, &[(1000, 0.0)])]),
+            group("pendulum", "sac", "", vec![run("pendulum", "sac", 0, &sac0), run("pendulum", "sac", 1, &sac1)]),
+            group(
+                "pendulum-p",
+                "rsac",
+                "",
+                vec![
+                    run("pendulum-p", "rsac", 0, &[(1000, -700.0), (2000, -500.0)]),
+                    run("pendulum-p", "rsac", 2, &[(1000, -900.0), (2000, -800.0), (3000, -650.0), (4000, -600.0)]),
+                ],
+            ),
+            group("push-r-bump", "rsac", "", vec![run("push-r-bump", "rsac", 0, &[(1000, 0.5)])]),
+        ];
+        // the paper's configuration is the reference; none for SAC itself or push-r-bump
+        let reference = sac_reference(&groups, &groups[2]).unwrap();
+        assert_eq!(reference.variant, "");
+        assert!(sac_reference(&groups, &groups[1]).is_none() && sac_reference(&groups, &groups[3]).is_none());
+
+        let random = -1000.0;
+        let row = score_row(&groups[2], reference, random);
+        assert_eq!(row.reference_env, "pendulum");
+        // seed 0 stops at 2000: both SAC seeds count, each up to 2000:
+        // final (-200 + -100) / 2, best the same, last 10 (-300 + -350) / 2
+        let s0 = &row.seeds[0];
+        assert_eq!((s0.seed, s0.step, s0.returns), (0, 2000, [-500.0, -500.0, -600.0]));
+        assert_eq!(s0.reference, Some([-150.0, -150.0, -325.0]));
+        // seed 2 reaches 4000, which no SAC seed reached
+        assert_eq!((row.seeds[1].step, row.seeds[1].reference), (4000, None));
+        let sc = row.scores();
+        let want = [100.0 * 500.0 / 850.0, 100.0 * 500.0 / 850.0, 100.0 * 400.0 / 675.0];
+        assert!(sc[0].unwrap().iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{sc:?}");
+        assert_eq!(sc[1], None);
+        // a reference no better than random actions gives no scale
+        assert_eq!(score_row(&groups[2], reference, -100.0).scores()[0], None);
+        // at step 3000 only SAC seed 0 trained as far
+        let row = score_row(&group("pendulum", "rtd3", "", vec![run("pendulum", "rtd3", 0, &sac0)]), reference, random);
+        assert_eq!(row.seeds[0].reference, Some([-300.0, -200.0, -300.0]));
+        assert_eq!(row.scores()[0], Some([100.0; 3]));
+        let md = scores_md(&[row]);
+        assert!(
+            md.contains("| pendulum | rtd3 | sac on pendulum | -1000.0 | 3000 | 100 | 100 | 100 | 1 of 1, 1 of 1 |"),
+            "{md}"
+        );
+    }
 }
