@@ -245,6 +245,7 @@ fn report_over_real_runs() {
 
     // the index is well-formed and every picture it shows exists
     let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(html.contains("<h3>Against full-state SAC</h3>") && html.contains("<td>sac on pendulum</td>"), "scores");
     let opt = roxmltree::ParsingOptions { allow_dtd: true, ..Default::default() };
     let doc = roxmltree::Document::parse_with_options(&html, opt).unwrap();
     let imgs: Vec<&str> =

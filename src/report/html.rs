@@ -4,7 +4,7 @@
 use std::fmt::Write;
 
 use super::runs::Run;
-use super::stats::{fmt_over, CostRow, ReturnRow};
+use super::stats::{fmt_over, scores_intro, CostRow, ReturnRow, ScoreRow, SCORE_COLUMNS};
 
 pub fn esc(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
@@ -26,6 +26,7 @@ pub struct Page<'a> {
     pub runs: &'a [Run],
     pub warnings: &'a [String],
     pub returns: &'a [ReturnRow],
+    pub scores: &'a [ScoreRow],
     pub cost: &'a [CostRow],
     pub sections: Vec<Section>,
     pub tables: Vec<(&'a str, &'a str)>,
@@ -94,7 +95,24 @@ pub fn render(p: &Page) -> String {
             esc(&fmt_over(&r.best))
         );
     }
-    s += "</table>\n<table>\n<tr><th>env</th><th>algorithm</th><th>ms per update</th><th>s per 1000 steps</th><th>device</th></tr>\n";
+    s += "</table>\n";
+    if !p.scores.is_empty() {
+        let _ =
+            write!(s, "<h3>Against full-state SAC</h3>\n<p class=\"note\">{}</p>\n<table>\n<tr>", esc(&scores_intro()));
+        for c in SCORE_COLUMNS {
+            let _ = write!(s, "<th>{}</th>", esc(c));
+        }
+        s += "</tr>\n";
+        for r in p.scores {
+            s += "<tr>";
+            for c in r.cells() {
+                let _ = write!(s, "<td>{}</td>", esc(&c));
+            }
+            s += "</tr>\n";
+        }
+        s += "</table>\n";
+    }
+    s += "<table>\n<tr><th>env</th><th>algorithm</th><th>ms per update</th><th>s per 1000 steps</th><th>device</th></tr>\n";
     for c in p.cost {
         let _ = writeln!(
             s,

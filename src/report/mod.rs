@@ -307,6 +307,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         runs: &all_runs,
         warnings: &warnings,
         returns: &rows,
+        scores: &scores,
         cost: &cost,
         sections,
         tables: vec![

@@ -230,6 +230,46 @@ impl ScoreRow {
     }
 }
 
+/// What the scores' tables (Markdown and HTML) say above their rows.
+pub fn scores_intro() -> String {
+    format!(
+        "Each seed's final evaluation, best evaluation and the mean of its last {LAST_EVALS} evaluations, \
+         scored 100 (R − random) / (SAC − random): uniformly random actions (mean of {RANDOM_EPISODES} \
+         episodes) score 0, and the same measure of the full-state SAC experiment, over its evaluations up \
+         to the seed's last step and averaged over its seeds, scores 100. Seeds in order, / between them; \
+         the last column counts seeds at 90 or more."
+    )
+}
+
+pub const SCORE_COLUMNS: [&str; 9] =
+    ["env", "algorithm", "reference", "random", "steps", "final", "best", "last 10", "≥ 90: final, last 10"];
+
+impl ScoreRow {
+    /// The row of the scores' tables, one string per [`SCORE_COLUMNS`] entry.
+    pub fn cells(&self) -> [String; 9] {
+        let scores = self.scores();
+        let col = |i: usize| -> String {
+            let v: Vec<String> =
+                scores.iter().map(|sc| sc.map(|v| format!("{:.0}", v[i])).unwrap_or("–".into())).collect();
+            v.join(" / ")
+        };
+        let count = |i: usize| scores.iter().filter(|sc| sc.is_some_and(|v| v[i] >= 90.0)).count();
+        let mut steps: Vec<String> = self.seeds.iter().map(|sd| sd.step.to_string()).collect();
+        steps.dedup();
+        [
+            self.env.clone(),
+            self.label.clone(),
+            format!("{} on {}", self.reference_label, self.reference_env),
+            fmt_num(self.random),
+            steps.join(" / "),
+            col(0),
+            col(1),
+            col(2),
+            format!("{} of {n}, {} of {n}", count(0), count(2), n = scores.len()),
+        ]
+    }
+}
+
 /// The full-state SAC experiment `g` is compared with: SAC on the env itself for a full-state
 /// env, on its full-state version for a partially observed one (none for push-r-bump), the
 /// paper's configuration first; `None` for that experiment itself or when the report has none.
@@ -545,42 +585,12 @@ pub fn tables_md(rows: &[ReturnRow], scores: &[ScoreRow], cost: &[CostRow], reco
 
 /// The scores' table: per seed, as in the paper's "3 of 3 seeds" reading of table 1.
 fn scores_md(rows: &[ScoreRow]) -> String {
-    let mut s = format!(
-        "\n# Against full-state SAC\n\nEach seed's final evaluation, best evaluation and the mean of its last \
-         {LAST_EVALS} evaluations, scored `100 (R − random) / (SAC − random)`: uniformly random actions \
-         (mean of {RANDOM_EPISODES} episodes) score 0, and the same measure of the full-state SAC experiment, \
-         over its evaluations up to the seed's last step and averaged over its seeds, scores 100. Seeds in \
-         order, `/` between them; the last column counts seeds at 90 or more.\n\n"
-    );
-    s += "| env | algorithm | reference | random | steps | final | best | last 10 | ≥ 90: final, last 10 |\n\
-          |---|---|---|---|---|---|---|---|---|\n";
+    let mut s = format!("\n# Against full-state SAC\n\n{}\n\n| {} |\n|", scores_intro(), SCORE_COLUMNS.join(" | "));
+    s += &"---|".repeat(SCORE_COLUMNS.len());
+    s += "\n";
     for r in rows {
-        let scores = r.scores();
-        let col = |i: usize| -> String {
-            let v: Vec<String> =
-                scores.iter().map(|sc| sc.map(|v| format!("{:.0}", v[i])).unwrap_or("–".into())).collect();
-            v.join(" / ")
-        };
-        let count = |i: usize| scores.iter().filter(|sc| sc.is_some_and(|v| v[i] >= 90.0)).count();
-        let mut steps: Vec<u64> = r.seeds.iter().map(|sd| sd.step).collect();
-        steps.dedup();
-        let steps: Vec<String> = steps.iter().map(|s| s.to_string()).collect();
-        let _ = writeln!(
-            s,
-            "| {} | {} | {} on {} | {} | {} | {} | {} | {} | {} of {n}, {} of {n} |",
-            md(&r.env),
-            md(&r.label),
-            md(&r.reference_label),
-            md(&r.reference_env),
-            fmt_num(r.random),
-            steps.join(" / "),
-            col(0),
-            col(1),
-            col(2),
-            count(0),
-            count(2),
-            n = scores.len()
-        );
+        let cells: Vec<String> = r.cells().iter().map(|c| md(c)).collect();
+        let _ = writeln!(s, "| {} |", cells.join(" | "));
     }
     s
 }
