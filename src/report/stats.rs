@@ -216,20 +216,6 @@ pub struct ScoreRow {
     pub seeds: Vec<SeedScore>,
 }
 
-impl ScoreRow {
-    /// Each seed's (final, best, last-10) scores; `None` where the reference is too short (or
-    /// not above random).
-    pub fn scores(&self) -> Vec<Option<[f64; 3]>> {
-        let score = |v: f64, r: f64| 100.0 * (v - self.random) / (r - self.random);
-        // a reference no better than random actions gives no scale
-        let scaled = |r: &[f64; 3]| r.iter().all(|&x| x - self.random > 1e-9);
-        self.seeds
-            .iter()
-            .map(|s| s.reference.filter(scaled).map(|r| [0, 1, 2].map(|i| score(s.returns[i], r[i]))))
-            .collect()
-    }
-}
-
 /// What the scores' tables (Markdown and HTML) say above their rows.
 pub fn scores_intro() -> String {
     format!(
@@ -245,6 +231,18 @@ pub const SCORE_COLUMNS: [&str; 9] =
     ["env", "algorithm", "reference", "random", "steps", "final", "best", "last 10", "≥ 90: final, last 10"];
 
 impl ScoreRow {
+    /// Each seed's (final, best, last-10) scores; `None` where the reference is too short (or
+    /// not above random).
+    pub fn scores(&self) -> Vec<Option<[f64; 3]>> {
+        let score = |v: f64, r: f64| 100.0 * (v - self.random) / (r - self.random);
+        // a reference no better than random actions gives no scale
+        let scaled = |r: &[f64; 3]| r.iter().all(|&x| x - self.random > 1e-9);
+        self.seeds
+            .iter()
+            .map(|s| s.reference.filter(scaled).map(|r| [0, 1, 2].map(|i| score(s.returns[i], r[i]))))
+            .collect()
+    }
+
     /// The row of the scores' tables, one string per [`SCORE_COLUMNS`] entry.
     pub fn cells(&self) -> [String; 9] {
         let scores = self.scores();
@@ -583,7 +581,7 @@ pub fn tables_md(rows: &[ReturnRow], scores: &[ScoreRow], cost: &[CostRow], reco
     s
 }
 
-/// The scores' table: per seed, as in the paper's "3 of 3 seeds" reading of table 1.
+/// The scores' table, one row per experiment and the seeds side by side.
 fn scores_md(rows: &[ScoreRow]) -> String {
     let mut s = format!("\n# Against full-state SAC\n\n{}\n\n| {} |\n|", scores_intro(), SCORE_COLUMNS.join(" | "));
     s += &"---|".repeat(SCORE_COLUMNS.len());
