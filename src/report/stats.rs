@@ -88,11 +88,7 @@ pub fn return_row(g: &Group, budgets: &[u64]) -> ReturnRow {
     let at_budget = budgets
         .iter()
         .map(|&b| {
-            let v: Vec<f64> = per_seed
-                .iter()
-                .filter(|s| s.iter().any(|(step, _)| *step >= b))
-                .filter_map(|s| s.iter().filter(|(step, _)| *step <= b).max_by_key(|(step, _)| *step).map(|(_, v)| *v))
-                .collect();
+            let v: Vec<f64> = per_seed.iter().filter_map(|s| measures_if_reached(s, b)).map(|m| m[0]).collect();
             (b, over_seeds(&v))
         })
         .collect();
@@ -184,6 +180,12 @@ fn measures(ev: &[(u64, f64)], upto: u64) -> Option<[f64; 3]> {
         ev.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
         tail.iter().sum::<f64>() / tail.len() as f64,
     ])
+}
+
+/// [`measures`] up to `step` of a seed that trained as far (an evaluation at or after it): a
+/// seed that stopped earlier has no value at that step.
+fn measures_if_reached(ev: &[(u64, f64)], step: u64) -> Option<[f64; 3]> {
+    ev.iter().any(|(t, _)| *t >= step).then(|| measures(ev, step)).flatten()
 }
 
 /// One seed's returns beside the full-state SAC reference's at the same step.
@@ -289,11 +291,7 @@ pub fn score_row(g: &Group, reference: &Group, random: f64) -> ScoreRow {
         .filter_map(|r| {
             let ev = r.series("/eval", "eval_return_mean");
             let step = ev.iter().map(|(t, _)| *t).max()?;
-            let at: Vec<[f64; 3]> = ref_evals
-                .iter()
-                .filter(|s| s.iter().any(|(t, _)| *t >= step))
-                .filter_map(|s| measures(s, step))
-                .collect();
+            let at: Vec<[f64; 3]> = ref_evals.iter().filter_map(|s| measures_if_reached(s, step)).collect();
             let n = at.len() as f64;
             Some(SeedScore {
                 seed: r.seed,
