@@ -17,8 +17,8 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn args(algo: &str, env: &str, out: &Path) -> Vec<String> {
-    // long enough that the killed run is still going when the test kills it
-    let steps = if algo.starts_with('r') { "2000" } else { "12000" };
+    // the killed run is held at step 750 (`ROCP_HOLD`), so any length past it will do
+    let steps = "1200";
     let mut v: Vec<String> =
         ["train", "--algo", algo, "--env", env, "--device", "cpu", "--steps", steps, "--seed", "3"]
             .iter()
@@ -55,23 +55,22 @@ fn kill_mid_episode_and_resume(algo: &str, env: &str) {
     assert!(st.success());
 
     let b = tmp(&format!("{algo}-b"));
-    let mut child =
-        Command::new(BIN).args(args(algo, env, &b)).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
-    // wait for a checkpoint and an evaluation after it at step 700: episodes end at multiples of
-    // 200, so the process is then in the middle of the episode 600..800 (or later)
-    let deadline = Instant::now() + Duration::from_secs(300);
-    loop {
+    // hold the run after step 750, past the checkpoint at 600 and the evaluation at 700:
+    // episodes end at multiples of 200, so it is in the middle of the episode 600..800
+    let mut child = Command::new(BIN)
+        .args(args(algo, env, &b))
+        .env("ROCP_HOLD", "750")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(600);
+    while !b.join("held").exists() {
         std::thread::sleep(Duration::from_millis(10));
-        let evals = metrics::read(&b.join("metrics.mcap"))
-            .map(|(m, _)| m.iter().filter(|m| m.topic == "/eval").count())
-            .unwrap_or(0);
-        let ckpt = b.join("checkpoints").join("step-0000000600").join("manifest.json").exists();
-        if ckpt && evals >= 7 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "{algo}: no checkpoint at 600 and evaluation at 700");
-        assert!(child.try_wait().unwrap().is_none(), "{algo}: finished before it could be killed; make the run longer");
+        assert!(Instant::now() < deadline, "{algo}: the run did not reach step 750");
+        assert!(child.try_wait().unwrap().is_none(), "{algo}: the run ended before step 750");
     }
+    assert!(b.join("checkpoints").join("step-0000000600").join("manifest.json").exists());
     child.kill().unwrap();
     child.wait().unwrap();
     let (partial, complete) = metrics::read(&b.join("metrics.mcap")).unwrap();

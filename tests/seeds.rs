@@ -151,24 +151,27 @@ fn batched_sac_seeds_equal_single_seed_runs() {
     batched_equals_single("sac", "pendulum");
 }
 
-/// Wait until `dir/seed-*/metrics.mcap` of every seed holds `evals` evaluations and the
-/// checkpoint at `ckpt` exists.
-fn wait_for(child: &mut std::process::Child, dirs: &[PathBuf], ckpt: u64, evals: usize, what: &str) {
-    let deadline = Instant::now() + Duration::from_secs(300);
-    loop {
+/// Start `a` held after step `hold` (`ROCP_HOLD`) and wait until every seed folder in `dirs`
+/// says it is held there, with the checkpoint at `ckpt` written.
+fn start_held(a: &[String], hold: u64, dirs: &[PathBuf], ckpt: u64, what: &str) -> std::process::Child {
+    let mut child = Command::new(BIN)
+        .args(a)
+        .env("ROCP_HOLD", hold.to_string())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(600);
+    while !dirs.iter().all(|d| d.join("held").exists()) {
         std::thread::sleep(Duration::from_millis(10));
-        let ready = dirs.iter().all(|d| {
-            let n = metrics::read(&d.join("metrics.mcap"))
-                .map(|(m, _)| m.iter().filter(|m| m.topic == "/eval").count())
-                .unwrap_or(0);
-            n >= evals && d.join("checkpoints").join(format!("step-{ckpt:010}")).join("manifest.json").exists()
-        });
-        if ready {
-            return;
-        }
-        assert!(Instant::now() < deadline, "{what}: no checkpoint at {ckpt} and {evals} evaluations");
-        assert!(child.try_wait().unwrap().is_none(), "{what}: finished before it could be stopped; make it longer");
+        assert!(Instant::now() < deadline, "{what}: not held at step {hold}");
+        assert!(child.try_wait().unwrap().is_none(), "{what}: ended before step {hold}");
     }
+    for d in dirs {
+        let c = d.join("checkpoints").join(format!("step-{ckpt:010}")).join("manifest.json");
+        assert!(c.exists(), "{what}: no {}", c.display());
+    }
+    child
 }
 
 #[test]
@@ -177,15 +180,10 @@ fn killed_batched_run_resumes_exactly() {
     let a = tmp("kill-a");
     assert!(run(&args("rsac", "pendulum-p", 1500, "0,5", &a), &[]).status.success());
     let b = tmp("kill-b");
-    let mut child = Command::new(BIN)
-        .args(args("rsac", "pendulum-p", 1500, "0,5", &b))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
     let dirs: Vec<PathBuf> = seeds.iter().map(|s| b.join(format!("seed-{s}"))).collect();
-    // a checkpoint at 500 and the evaluation at 600: killed inside the episode 600..800
-    wait_for(&mut child, &dirs, 500, 4, "batched rsac");
+    // held at 700, past the checkpoint at 500 and the evaluation at 600: killed inside the
+    // episode 600..800
+    let mut child = start_held(&args("rsac", "pendulum-p", 1500, "0,5", &b), 700, &dirs, 500, "batched rsac");
     child.kill().unwrap();
     child.wait().unwrap();
     // resume the batch through the folder that holds its seeds
@@ -203,18 +201,13 @@ fn killed_batched_run_resumes_exactly() {
 #[test]
 fn sigterm_checkpoints_and_resumes_exactly() {
     for (algo, env) in [("rsac", "pendulum-p"), ("sac", "pendulum")] {
-        let steps = if algo == "sac" { 6000 } else { 1500 };
+        let steps = 1500;
         let a = tmp(&format!("term-{algo}-a"));
         assert!(run(&args(algo, env, steps, "2,3", &a), &[]).status.success());
         let b = tmp(&format!("term-{algo}-b"));
-        let mut child = Command::new(BIN)
-            .args(args(algo, env, steps, "2,3", &b))
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
         let dirs: Vec<PathBuf> = [2, 3].iter().map(|s| b.join(format!("seed-{s}"))).collect();
-        wait_for(&mut child, &dirs, 250, 3, algo);
+        // held at 460, past the checkpoint at 250 and the evaluation at 450
+        let child = start_held(&args(algo, env, steps, "2,3", &b), 460, &dirs, 250, algo);
         let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
         assert!(st.success());
         let out = child.wait_with_output().unwrap();

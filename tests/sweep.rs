@@ -244,6 +244,9 @@ fn run_local_and_status_in_every_state() {
         Command::new(BIN)
             .args(["sweep", "run", &ds, "--task", "2"])
             .env("RAYON_NUM_THREADS", "1")
+            // held after step 450, past the checkpoint at 400, until the SIGTERM below: it
+            // cannot finish before it is stopped, however fast the machine
+            .env("ROCP_HOLD", "450")
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .process_group(0)

@@ -745,6 +745,7 @@ fn run<B: Backend>(
     }
     let every = cfg.checkpoint_every.max(1);
     let fault = fault_injection();
+    let hold_at = hold_step();
     while step < cfg.steps && runs.iter().any(|r| r.running()) {
         // act and store
         let wall = start.elapsed().as_secs_f64();
@@ -839,6 +840,9 @@ fn run<B: Backend>(
             }
             break;
         }
+        if hold_at == Some(step) {
+            hold(runs, step);
+        }
     }
     bar.finish_and_clear();
     let mut out = Vec::new();
@@ -865,6 +869,26 @@ fn fault_injection() -> Option<(u64, u64)> {
     let v = std::env::var("ROCP_FAULT").ok()?;
     let (s, t) = v.split_once('@')?;
     Some((s.trim().parse().ok()?, t.trim().parse().ok()?))
+}
+
+/// `ROCP_HOLD=STEP`: stop working after that step until killed or asked to stop (tests that
+/// signal a run at a known point of an episode, however fast the machine; README "Environment
+/// variables").
+fn hold_step() -> Option<u64> {
+    std::env::var("ROCP_HOLD").ok()?.trim().parse().ok()
+}
+
+/// Announce the hold with a file `held` in every seed's run folder (what the test waits for),
+/// then wait. Nothing is flushed first: a kill finds what it would have found at this step. A
+/// stop request (SIGTERM, SIGINT) ends the wait, and the loop stops at the next step.
+fn hold<B: Backend>(runs: &[SeedRun<B>], step: u64) {
+    for d in runs.iter().filter_map(|r| r.dir.as_ref()) {
+        let _ = std::fs::write(d.join("held"), step.to_string());
+    }
+    eprintln!("ROCP_HOLD: holding after step {step}");
+    while !stop_requested() {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
 }
 
 fn progress_bar(show: bool, steps: u64, at: u64) -> indicatif::ProgressBar {
