@@ -11,8 +11,8 @@ a column per window, of rocp / torch ratios, and the goals checked in every wind
 - no row slower than PyTorch (ratio above 1).
 
 Usage: scripts/vs_torch.py [--windows 3] [--torch PYTHON] [--bin target/release/rocp-gpu]
-       [--out DIR] [--isa native|avx2]
-Each window's raw output goes to DIR (default: target/vs-torch/) as w<N>-<bench>.txt. Needs
+       [--out DIR] [--isa native|avx2] [--saved]
+Each window's raw output goes to DIR (default: target/vs-torch/) as w<N>-<bench>.txt (`--saved` prints the table again from them). Needs
 a release build (`cargo build --release`) and a Python with torch (by default the one running
 this script). A window takes about 5 minutes on a 2-core Zen 5 and 10-15 on a 2-core Xeon.
 
@@ -108,7 +108,11 @@ def main():
     ap.add_argument("--bin", default="target/release/rocp-gpu")
     ap.add_argument("--out", default="target/vs-torch")
     ap.add_argument("--isa", choices=["native", "avx2"], default="native")
+    ap.add_argument("--saved", action="store_true",
+                    help="print the table again from the outputs saved in --out, without running")
     a = ap.parse_args()
+    if a.saved:
+        return summarize(a, saved_windows(a))
     if not os.access(a.bin, os.X_OK):
         sys.exit(f"error: {a.bin} is not an executable: build it with `cargo build --release`")
     if subprocess.run([a.torch, "-c", "import torch"], capture_output=True).returncode != 0:
@@ -137,7 +141,27 @@ def main():
                 sys.exit(f"error: bench {name} printed no measured ratio, see {a.out}/w{w}-{name}.txt")
             got.update(r)
         windows.append((f"{start}-{time.strftime('%H:%M', time.gmtime())}", got))
+    summarize(a, windows)
 
+
+def saved_windows(a):
+    """The windows saved in a.out (w1-rnn.txt ...), each named by its files' last write (UTC)."""
+    windows = []
+    for w in range(1, a.windows + 1):
+        got, times = {}, []
+        for name in BENCHES:
+            path = os.path.join(a.out, f"w{w}-{name}.txt")
+            if not os.path.exists(path):
+                sys.exit(f"error: {path} not found")
+            with open(path) as f:
+                got.update(ratios(name, f.read()))
+            times.append(os.path.getmtime(path))
+        windows.append((f"saved, ended {time.strftime('%H:%M', time.gmtime(max(times)))}", got))
+    return windows
+
+
+def summarize(a, windows):
+    """The table of ratios, a column per window, and the goals checked in every window."""
     keys = list(windows[0][1])
     isa = ", AVX-512 hidden from both (scripts/hide-avx512.c)" if a.isa == "avx2" else ""
     print(f"Machine: {machine()}{isa}; {time.strftime('%Y-%m-%d', time.gmtime())}, windows UTC. rocp / torch:\n")
@@ -148,8 +172,8 @@ def main():
         cells = ["-" if v is None else (f"**{v:.2f}**" if v > 1.0 else f"{v:.2f}") for v in vals]
         print(f"| {k} | " + " | ".join(cells) + " |")
 
-    def worst(pred):
-        vals = [(v, k) for _, g in windows for k, v in g.items() if pred(k)]
+    def worst(pred, g):
+        vals = [(v, k) for k, v in g.items() if pred(k)]
         return max(vals) if vals else None
 
     goals = [
@@ -159,12 +183,15 @@ def main():
     ]
     print()
     for name, pred, limit in goals:
-        w = worst(pred)
-        if w is None:
+        per = [worst(pred, g) for _, g in windows]
+        if all(w is None for w in per):
             print(f"- {name}: no such row measured")
-        else:
-            verdict = "met" if w[0] <= limit else "NOT met"
-            print(f"- {name}: {verdict} in {len(windows)} window(s); highest {w[0]:.2f} ({w[1]})")
+            continue
+        met = sum(1 for w in per if w is not None and w[0] <= limit)
+        hi, i = max((w, i) for i, w in enumerate(per) if w is not None)
+        verdict = "met" if met == len(windows) else "NOT met"
+        print(f"- {name}: {verdict}: in {met} of {len(windows)} window(s); "
+              f"highest {hi[0]:.2f} ({hi[1]}, window {i + 1})")
 
 
 if __name__ == "__main__":
