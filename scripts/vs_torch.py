@@ -112,7 +112,7 @@ def main():
                     help="print the table again from the outputs saved in --out, without running")
     a = ap.parse_args()
     if a.saved:
-        return summarize(a, saved_windows(a))
+        return summarize(a, *saved_windows(a))
     if not os.access(a.bin, os.X_OK):
         sys.exit(f"error: {a.bin} is not an executable: build it with `cargo build --release`")
     if subprocess.run([a.torch, "-c", "import torch"], capture_output=True).returncode != 0:
@@ -141,11 +141,12 @@ def main():
                 sys.exit(f"error: bench {name} printed no measured ratio, see {a.out}/w{w}-{name}.txt")
             got.update(r)
         windows.append((f"{start}-{time.strftime('%H:%M', time.gmtime())}", got))
-    summarize(a, windows)
+    summarize(a, windows, machine(), time.strftime("%Y-%m-%d", time.gmtime()))
 
 
 def saved_windows(a):
-    """The windows saved in a.out (w1-rnn.txt ...), each named by its files' last write (UTC)."""
+    """The windows saved in a.out (w1-rnn.txt ...), each named by its files' last write (UTC),
+    with the machine they name and the day they ended (not this machine's or today's)."""
     windows = []
     for w in range(1, a.windows + 1):
         got, times = {}, []
@@ -157,14 +158,17 @@ def saved_windows(a):
                 got.update(ratios(name, f.read()))
             times.append(os.path.getmtime(path))
         windows.append((f"saved, ended {time.strftime('%H:%M', time.gmtime(max(times)))}", got))
-    return windows
+    with open(os.path.join(a.out, "w1-rnn.txt")) as f:
+        m = re.search(r"Machine: ([^;]*)", f.read())
+    day = time.strftime("%Y-%m-%d", time.gmtime(max(times)))
+    return windows, (m.group(1) if m else "not named in the saved outputs"), day
 
 
-def summarize(a, windows):
+def summarize(a, windows, machine_name, day):
     """The table of ratios, a column per window, and the goals checked in every window."""
     keys = list(windows[0][1])
     isa = ", AVX-512 hidden from both (scripts/hide-avx512.c)" if a.isa == "avx2" else ""
-    print(f"Machine: {machine()}{isa}; {time.strftime('%Y-%m-%d', time.gmtime())}, windows UTC. rocp / torch:\n")
+    print(f"Machine: {machine_name}{isa}; {day}, windows UTC. rocp / torch:\n")
     print("| row | " + " | ".join(f"window {i + 1} ({span})" for i, (span, _) in enumerate(windows)) + " |")
     print("|---|" + "---|" * len(windows))
     for k in keys:

@@ -4,9 +4,10 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
 use rocp_gpu::metrics;
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_rocp-gpu");
 
@@ -57,20 +58,7 @@ fn kill_mid_episode_and_resume(algo: &str, env: &str) {
     let b = tmp(&format!("{algo}-b"));
     // hold the run after step 750, past the checkpoint at 600 and the evaluation at 700:
     // episodes end at multiples of 200, so it is in the middle of the episode 600..800
-    let mut child = Command::new(BIN)
-        .args(args(algo, env, &b))
-        .env("ROCP_HOLD", "750")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(600);
-    while !b.join("held").exists() {
-        std::thread::sleep(Duration::from_millis(10));
-        assert!(Instant::now() < deadline, "{algo}: the run did not reach step 750");
-        assert!(child.try_wait().unwrap().is_none(), "{algo}: the run ended before step 750");
-    }
-    assert!(b.join("checkpoints").join("step-0000000600").join("manifest.json").exists());
+    let mut child = common::start_held(&args(algo, env, &b), 750, std::slice::from_ref(&b), 600, algo);
     child.kill().unwrap();
     child.wait().unwrap();
     let (partial, complete) = metrics::read(&b.join("metrics.mcap")).unwrap();

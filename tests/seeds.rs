@@ -6,10 +6,11 @@
 //! others finish; every agent and cell runs batched.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Output};
 
 use rocp_gpu::metrics;
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_rocp-gpu");
 
@@ -151,29 +152,6 @@ fn batched_sac_seeds_equal_single_seed_runs() {
     batched_equals_single("sac", "pendulum");
 }
 
-/// Start `a` held after step `hold` (`ROCP_HOLD`) and wait until every seed folder in `dirs`
-/// says it is held there, with the checkpoint at `ckpt` written.
-fn start_held(a: &[String], hold: u64, dirs: &[PathBuf], ckpt: u64, what: &str) -> std::process::Child {
-    let mut child = Command::new(BIN)
-        .args(a)
-        .env("ROCP_HOLD", hold.to_string())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(600);
-    while !dirs.iter().all(|d| d.join("held").exists()) {
-        std::thread::sleep(Duration::from_millis(10));
-        assert!(Instant::now() < deadline, "{what}: not held at step {hold}");
-        assert!(child.try_wait().unwrap().is_none(), "{what}: ended before step {hold}");
-    }
-    for d in dirs {
-        let c = d.join("checkpoints").join(format!("step-{ckpt:010}")).join("manifest.json");
-        assert!(c.exists(), "{what}: no {}", c.display());
-    }
-    child
-}
-
 #[test]
 fn killed_batched_run_resumes_exactly() {
     let seeds = [0u64, 5];
@@ -183,7 +161,7 @@ fn killed_batched_run_resumes_exactly() {
     let dirs: Vec<PathBuf> = seeds.iter().map(|s| b.join(format!("seed-{s}"))).collect();
     // held at 700, past the checkpoint at 500 and the evaluation at 600: killed inside the
     // episode 600..800
-    let mut child = start_held(&args("rsac", "pendulum-p", 1500, "0,5", &b), 700, &dirs, 500, "batched rsac");
+    let mut child = common::start_held(&args("rsac", "pendulum-p", 1500, "0,5", &b), 700, &dirs, 500, "batched rsac");
     child.kill().unwrap();
     child.wait().unwrap();
     // resume the batch through the folder that holds its seeds
@@ -207,7 +185,7 @@ fn sigterm_checkpoints_and_resumes_exactly() {
         let b = tmp(&format!("term-{algo}-b"));
         let dirs: Vec<PathBuf> = [2, 3].iter().map(|s| b.join(format!("seed-{s}"))).collect();
         // held at 460, past the checkpoint at 250 and the evaluation at 450
-        let child = start_held(&args(algo, env, steps, "2,3", &b), 460, &dirs, 250, algo);
+        let child = common::start_held(&args(algo, env, steps, "2,3", &b), 460, &dirs, 250, algo);
         let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
         assert!(st.success());
         let out = child.wait_with_output().unwrap();

@@ -266,9 +266,8 @@ fn run_local_and_status_in_every_state() {
     }
     // SAFETY (each kill): kill(2) on the process group the test started
     let signal = |sig: i32| assert_eq!(unsafe { libc::kill(-(child.id() as i32), sig) }, 0, "signal {sig}");
-    // paused (SIGSTOP) while it is looked at: it keeps its lock but cannot finish meanwhile (a
-    // second runner waits 2 s for the lock, longer than the rest of the task takes on a fast
-    // core)
+    // paused (SIGSTOP) while it is looked at: it keeps its lock (a second runner waits 2 s for
+    // it), and the hold keeps it from finishing
     signal(libc::SIGSTOP);
     let table = ok(&["sweep", "status", &ds]);
     assert!(table.lines().any(|l| l.starts_with("2 ") && l.contains(" running ")), "{table}");

@@ -143,3 +143,34 @@ pub fn assert_close_abs(what: &str, got: &[f64], want: &[f64], tol: f64) {
 pub fn len_of<T: TensorView>(t: &T) -> usize {
     t.len()
 }
+
+/// Starts `rocp-gpu` with `args`, held after step `hold` (`ROCP_HOLD`; stderr piped), and waits
+/// until every run folder in `dirs` says it is held there, with its checkpoint at `ckpt` written:
+/// tests that kill or stop a run at a known step, however fast the machine.
+pub fn start_held(
+    args: &[String],
+    hold: u64,
+    dirs: &[std::path::PathBuf],
+    ckpt: u64,
+    what: &str,
+) -> std::process::Child {
+    use std::time::{Duration, Instant};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_rocp-gpu"))
+        .args(args)
+        .env("ROCP_HOLD", hold.to_string())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(600);
+    while !dirs.iter().all(|d| d.join("held").exists()) {
+        std::thread::sleep(Duration::from_millis(10));
+        assert!(Instant::now() < deadline, "{what}: not held at step {hold}");
+        assert!(child.try_wait().unwrap().is_none(), "{what}: ended before step {hold}");
+    }
+    for d in dirs {
+        let c = d.join("checkpoints").join(format!("step-{ckpt:010}")).join("manifest.json");
+        assert!(c.exists(), "{what}: no {}", c.display());
+    }
+    child
+}
