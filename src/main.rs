@@ -216,7 +216,7 @@ enum BenchWhat {
     },
     /// GEMM at the shapes training uses (10x512x1024, 2000x512x1024, 1024^3, 5 modules) on the
     /// CPU backend and every wgpu adapter; GFLOP/s and the ratio to the CPU backend. Then the CPU's
-    /// recurrent step product (10x256x1024) with its weights strided and packed.
+    /// recurrent step product (10x256x1024) in the weight layouts and kernels it had and has.
     Kernels {
         /// Timed samples per case (the median is reported).
         #[arg(long, default_value_t = 5)]

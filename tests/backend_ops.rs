@@ -665,9 +665,10 @@ fn narrow_transposed_products_match_a_plain_loop() {
 /// directly on AVX-512 and on AVX2 + FMA) against `gemm_raw` bit for bit and against an f64
 /// loop, on every shape class the steps use (batch rows past and within a 6-row tile, `k`
 /// under, at and past the 512-deep blocks, panels of 8-64 columns and ones that take the
-/// `gemm_raw` fallback), with the output's padding between rows poisoned to show a write
-/// outside the product. Each microkernel path the CPU has runs too (on AVX-512 machines the
-/// AVX2 one is otherwise never taken), on the shapes it takes.
+/// `gemm_raw` fallback, panels packed in strips of 8, 16 and 64 columns), with the output's
+/// padding between rows poisoned to show a write outside the product. Each microkernel path
+/// the CPU has runs too (on AVX-512 machines the AVX2 one is otherwise never taken), on the
+/// shapes it takes.
 #[test]
 fn step_products_match_gemm() {
     use rocp_gpu::backend::scalar::Isa;
@@ -680,54 +681,68 @@ fn step_products_match_gemm() {
         for &m in &[1usize, 4, 6, 7, 10, 13, 64] {
             for &k in &[3usize, 256, 512, 513, 1024, 1100] {
                 for &n in &[16usize, 32, 48, 64, 40, 8, 24] {
-                    if path.is_some_and(|p| !p.takes(m, k, n)) {
-                        continue;
-                    }
-                    let (lda, ldc) = (k + 3, 4 * n + 5);
-                    let a: Vec<f32> = rng.vec(m * lda).iter().map(|&v| v as f32).collect();
-                    let p: Vec<f32> = rng.vec(k * n).iter().map(|&v| v as f32).collect();
-                    let mut got = vec![f32::NAN; m * ldc];
-                    let mut want = vec![f32::NAN; m * ldc];
-                    // SAFETY: the buffers hold every element the shapes and strides address.
-                    unsafe {
-                        match path {
-                            None => f32::step_product(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc),
-                            Some(path) => {
-                                path.step_product(m, k, n, a.as_ptr(), lda, p.as_ptr(), got.as_mut_ptr(), ldc)
+                    for &strip in &[64usize, 16, 8] {
+                        if path.is_some_and(|p| !p.takes(m, k, n, strip)) {
+                            continue;
+                        }
+                        let (lda, ldc) = (k + 3, 4 * n + 5);
+                        let a: Vec<f32> = rng.vec(m * lda).iter().map(|&v| v as f32).collect();
+                        let p: Vec<f32> = rng.vec(k * n).iter().map(|&v| v as f32).collect();
+                        // p ([k][n]) in strips: columns s0..s0 + w as a [k][w] matrix at s0·k
+                        let mut packed = vec![f32::NAN; k * n];
+                        for s0 in (0..n).step_by(strip) {
+                            let w = strip.min(n - s0);
+                            for l in 0..k {
+                                for u in 0..w {
+                                    packed[s0 * k + l * w + u] = p[l * n + s0 + u];
+                                }
                             }
                         }
-                        f32::gemm_raw(
-                            m,
-                            k,
-                            n,
-                            1.0,
-                            a.as_ptr(),
-                            lda as isize,
-                            1,
-                            p.as_ptr(),
-                            n as isize,
-                            1,
-                            0.0,
-                            want.as_mut_ptr(),
-                            ldc as isize,
-                            1,
-                        );
-                    }
-                    let case = format!("{path:?}: m {m} k {k} n {n}");
-                    for i in 0..m {
-                        for j in 0..ldc {
-                            let (g, w) = (got[i * ldc + j], want[i * ldc + j]);
-                            if j >= n {
-                                assert!(g.is_nan(), "{case}: padding ({i}, {j}) written");
-                                continue;
+                        let mut got = vec![f32::NAN; m * ldc];
+                        let mut want = vec![f32::NAN; m * ldc];
+                        // SAFETY: the buffers hold every element the shapes and strides address.
+                        unsafe {
+                            let pp = packed.as_ptr();
+                            match path {
+                                None => f32::step_product(m, k, n, a.as_ptr(), lda, pp, strip, got.as_mut_ptr(), ldc),
+                                Some(path) => {
+                                    path.step_product(m, k, n, a.as_ptr(), lda, pp, strip, got.as_mut_ptr(), ldc)
+                                }
                             }
-                            assert_eq!(g.to_bits(), w.to_bits(), "{case}: ({i}, {j}) {g} against gemm's {w}");
-                            let exact: f64 = (0..k).map(|l| a[i * lda + l] as f64 * p[l * n + j] as f64).sum();
-                            let scale: f64 = (0..k).map(|l| (a[i * lda + l] as f64 * p[l * n + j] as f64).abs()).sum();
-                            assert!(
-                                (g as f64 - exact).abs() <= 1e-6 * scale.max(1e-30),
-                                "{case}: ({i}, {j}) {g} against {exact}"
+                            f32::gemm_raw(
+                                m,
+                                k,
+                                n,
+                                1.0,
+                                a.as_ptr(),
+                                lda as isize,
+                                1,
+                                p.as_ptr(),
+                                n as isize,
+                                1,
+                                0.0,
+                                want.as_mut_ptr(),
+                                ldc as isize,
+                                1,
                             );
+                        }
+                        let case = format!("{path:?}: m {m} k {k} n {n} in strips of {strip}");
+                        for i in 0..m {
+                            for j in 0..ldc {
+                                let (g, w) = (got[i * ldc + j], want[i * ldc + j]);
+                                if j >= n {
+                                    assert!(g.is_nan(), "{case}: padding ({i}, {j}) written");
+                                    continue;
+                                }
+                                assert_eq!(g.to_bits(), w.to_bits(), "{case}: ({i}, {j}) {g} against gemm's {w}");
+                                let exact: f64 = (0..k).map(|l| a[i * lda + l] as f64 * p[l * n + j] as f64).sum();
+                                let scale: f64 =
+                                    (0..k).map(|l| (a[i * lda + l] as f64 * p[l * n + j] as f64).abs()).sum();
+                                assert!(
+                                    (g as f64 - exact).abs() <= 1e-6 * scale.max(1e-30),
+                                    "{case}: ({i}, {j}) {g} against {exact}"
+                                );
+                            }
                         }
                     }
                 }

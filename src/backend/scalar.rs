@@ -59,14 +59,24 @@ pub trait Scalar:
     fn sigmoid_in<const FMA: bool>(self) -> Self {
         Self::ONE / (Self::ONE + (-self).act_exp_in::<FMA>())
     }
-    /// A recurrent step's product: `C[i·ldc + j] = Σ_l A[i·lda + l]·P[l·n + j]` for `i < m`,
-    /// `j < n`, `l < k`, with `P` a packed `[k][n]` panel (`n ≤ 64`). The same arithmetic as
-    /// `gemm_raw` (bit for bit); f32 on AVX-512 or AVX2 calls gemm's microkernels directly,
-    /// which spares the crate's per-call dispatch, planning and allocations (the steps make
-    /// ~50 000 of these calls per RSAC update; 5 % off the products, session 10).
+    /// Width of the column strips the recurrent steps' weight panels are packed in
+    /// (`step_product`): f32 on a CPU with AVX2 + FMA and no AVX-512 16, the width of gemm's
+    /// widest AVX2 microkernel, so that each microkernel call streams one contiguous strip;
+    /// on AVX-512 64 (`GEMM_COLS`: a panel is one strip, already one run of whole cache lines
+    /// per `k` for its 64-unit calls); f64 16.
+    fn step_strip() -> usize;
+    /// A recurrent step's product: `C[i·ldc + j] = Σ_l A[i·lda + l]·P(l, j)` for `i < m`,
+    /// `j < n`, `l < k`, with `P` a packed panel of `n ≤ 64` columns in strips of `strip`
+    /// columns: columns `s0..s0 + w` (`w = min(strip, n − s0)`) are a `[k][w]` matrix at
+    /// `P[s0·k..]`, so `P(l, j) = P[s0·k + l·w + j − s0]` (`strip ≥ n`: one `[k][n]` matrix).
+    /// The same arithmetic as `gemm_raw` on the unpacked `[k][n]` matrix (bit for bit); f32 on
+    /// AVX-512 or AVX2 calls gemm's microkernels directly, which spares the crate's per-call
+    /// dispatch, planning and allocations (the steps make ~50 000 of these calls per RSAC
+    /// update; 5 % off the products, session 10).
     ///
     /// # Safety
-    /// As `gemm_raw`: every addressed element exists, C overlaps neither A nor P.
+    /// As `gemm_raw`: every addressed element exists, C overlaps neither A nor P. `strip` is a
+    /// multiple of 8.
     #[allow(clippy::too_many_arguments)]
     unsafe fn step_product(
         m: usize,
@@ -75,6 +85,7 @@ pub trait Scalar:
         a: *const Self,
         lda: usize,
         p: *const Self,
+        strip: usize,
         c: *mut Self,
         ldc: usize,
     );
@@ -103,7 +114,7 @@ pub trait Scalar:
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $name:expr, $exp:path, $tanh:path, $exp_in:ident, $tanh_in:ident, $step:ident) => {
+    ($t:ty, $name:expr, $exp:path, $tanh:path, $exp_in:ident, $tanh_in:ident, $step:ident, $strip:ident) => {
         impl Scalar for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -151,6 +162,9 @@ macro_rules! impl_scalar {
             fn min(self, o: Self) -> Self {
                 <$t>::min(self, o)
             }
+            fn step_strip() -> usize {
+                $strip()
+            }
             unsafe fn step_product(
                 m: usize,
                 k: usize,
@@ -158,10 +172,11 @@ macro_rules! impl_scalar {
                 a: *const Self,
                 lda: usize,
                 p: *const Self,
+                strip: usize,
                 c: *mut Self,
                 ldc: usize,
             ) {
-                $step(m, k, n, a, lda, p, c, ldc)
+                $step(m, k, n, a, lda, p, strip, c, ldc)
             }
             unsafe fn gemm_raw(
                 m: usize,
@@ -220,10 +235,21 @@ pub fn gemm_threaded(m: usize, n: usize, k: usize) -> bool {
     m >= 64 && m * n * k >= 1 << 24
 }
 
-impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, exp_f32, tanh_f32, step_product_f32);
-impl_scalar!(f64, "f64", f64::exp, f64::tanh, exact_exp, exact_tanh, step_product_gemm);
+impl_scalar!(f32, "f32", fast_exp_f32, fast_tanh_f32, exp_f32, tanh_f32, step_product_f32, step_strip_f32);
+impl_scalar!(f64, "f64", f64::exp, f64::tanh, exact_exp, exact_tanh, step_product_gemm, step_strip_f64);
 
-/// `Scalar::step_product` through `gemm_raw`.
+/// `Scalar::step_strip` for f64: strips of 16 like f32 on AVX2, so that the gradient checks
+/// (f64) run the strip layout on every machine, also where f32 packs whole panels (AVX-512).
+fn step_strip_f64() -> usize {
+    16
+}
+
+/// `Scalar::step_strip` for f32: the widest ISA's microkernel width (`Isa::strip`).
+fn step_strip_f32() -> usize {
+    Isa::detect().map_or(64, Isa::strip)
+}
+
+/// `Scalar::step_product` through `gemm_raw`, one call per strip.
 #[allow(clippy::too_many_arguments)]
 unsafe fn step_product_gemm<T: Scalar>(
     m: usize,
@@ -232,10 +258,29 @@ unsafe fn step_product_gemm<T: Scalar>(
     a: *const T,
     lda: usize,
     p: *const T,
+    strip: usize,
     c: *mut T,
     ldc: usize,
 ) {
-    T::gemm_raw(m, k, n, T::ONE, a, lda as isize, 1, p, n as isize, 1, T::ZERO, c, ldc as isize, 1)
+    for s0 in (0..n).step_by(strip) {
+        let w = strip.min(n - s0);
+        T::gemm_raw(
+            m,
+            k,
+            w,
+            T::ONE,
+            a,
+            lda as isize,
+            1,
+            p.add(s0 * k),
+            w as isize,
+            1,
+            T::ZERO,
+            c.add(s0),
+            ldc as isize,
+            1,
+        )
+    }
 }
 
 /// `Scalar::step_product` for f32: on AVX-512 (else AVX2 + FMA), the microkernels `gemm` itself
@@ -252,15 +297,16 @@ unsafe fn step_product_f32(
     a: *const f32,
     lda: usize,
     p: *const f32,
+    strip: usize,
     c: *mut f32,
     ldc: usize,
 ) {
     for isa in Isa::all() {
-        if isa.takes(m, k, n) {
-            return isa.step_product(m, k, n, a, lda, p, c, ldc);
+        if isa.takes(m, k, n, strip) {
+            return isa.step_product(m, k, n, a, lda, p, strip, c, ldc);
         }
     }
-    step_product_gemm(m, k, n, a, lda, p, c, ldc)
+    step_product_gemm(m, k, n, a, lda, p, strip, c, ldc)
 }
 
 /// The vector ISAs the CPU backend has its own f32 kernels for (x86-64): the steps' products
@@ -310,11 +356,31 @@ impl Isa {
         }
     }
 
-    /// Whether `step_product` takes this shape: `gemm` takes other paths for one row (a
-    /// matrix-vector product) and for k ≤ 2.
-    pub fn takes(self, m: usize, k: usize, n: usize) -> bool {
+    /// The widest microkernel call's units: the step panels' strip width on a CPU whose
+    /// widest ISA this is (`Scalar::step_strip`).
+    ///
+    /// On AVX2, a `[k][64]` panel read 16 columns a call (one 64-byte line every 256 bytes,
+    /// four passes) ran the step products of a 1 MiB layer at 67 GFLOP/s, one contiguous
+    /// `[k][16]` strip a call at 90 (`bench kernels`, 2-core Zen 3 with 512 KiB of L2; session
+    /// 20). The steps' own tasks there are already 16 units wide (the plan's small tasks; the
+    /// one-thread unroll did not change), so the strips pay where a plan's tasks are wider:
+    /// AVX2 cores with more L2, layers under half of it.
+    pub fn strip(self) -> usize {
+        match self {
+            Isa::Avx512 => 64,
+            Isa::Avx2 => 16,
+        }
+    }
+
+    /// Whether `step_product` takes this shape with panels in strips of `strip` columns:
+    /// `gemm` takes other paths for one row (a matrix-vector product) and for k ≤ 2.
+    pub fn takes(self, m: usize, k: usize, n: usize, strip: usize) -> bool {
         let lanes = self.lanes();
-        (2..=64).contains(&m) && n.is_multiple_of(lanes) && (lanes..=64).contains(&n) && k > 2
+        (2..=64).contains(&m)
+            && n.is_multiple_of(lanes)
+            && (lanes..=64).contains(&n)
+            && k > 2
+            && strip.is_multiple_of(lanes)
     }
 
     /// `Scalar::step_product` through this ISA's gemm microkernels.
@@ -331,17 +397,23 @@ impl Isa {
         a: *const f32,
         lda: usize,
         p: *const f32,
+        strip: usize,
         c: *mut f32,
         ldc: usize,
     ) {
-        assert!(self.takes(m, k, n) && Isa::all().any(|q| q == self), "{self:?} for {m}x{k}x{n}");
+        assert!(
+            self.takes(m, k, n, strip) && Isa::all().any(|q| q == self),
+            "{self:?} for {m}x{k}x{n} in strips of {strip}"
+        );
         #[cfg(target_arch = "x86_64")]
         match self {
-            Isa::Avx512 => step_product_ukr(&gemm_f32::microkernel::avx512f::f32::UKR, 16, m, k, n, a, lda, p, c, ldc),
-            Isa::Avx2 => step_product_ukr(&gemm_f32::microkernel::fma::f32::UKR, 8, m, k, n, a, lda, p, c, ldc),
+            Isa::Avx512 => {
+                step_product_ukr(&gemm_f32::microkernel::avx512f::f32::UKR, 16, m, k, n, a, lda, p, strip, c, ldc)
+            }
+            Isa::Avx2 => step_product_ukr(&gemm_f32::microkernel::fma::f32::UKR, 8, m, k, n, a, lda, p, strip, c, ldc),
         }
         #[cfg(not(target_arch = "x86_64"))]
-        let _ = (a, lda, p, c, ldc);
+        let _ = (a, lda, p, strip, c, ldc);
     }
 }
 
@@ -369,7 +441,8 @@ type Ukr<const V: usize> = [[unsafe fn(
 ); 6]; V];
 
 /// The step product through `ukr` (see `step_product_f32`): for each 512-deep block of `k`,
-/// each group of up to 6 batch rows and each group of up to `ukr.len()` vectors of units.
+/// each group of up to 6 batch rows, each strip and each group of up to `ukr.len()` vectors of
+/// the strip's units.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
@@ -382,6 +455,7 @@ unsafe fn step_product_ukr<const V: usize>(
     a: *const f32,
     lda: usize,
     p: *const f32,
+    strip: usize,
     c: *mut f32,
     ldc: usize,
 ) {
@@ -395,8 +469,11 @@ unsafe fn step_product_ukr<const V: usize>(
             let nr = (m - r0).min(6);
             let mut u0 = 0;
             while u0 < n {
-                let mr = (n - u0).min(V * lanes);
-                let lhs = p.add(depth * n + u0);
+                // the strip of unit u0: its first unit and width
+                let s0 = u0 / strip * strip;
+                let w = strip.min(n - s0);
+                let mr = (s0 + w - u0).min(V * lanes);
+                let lhs = p.add(s0 * k + depth * w + u0 - s0);
                 // (m, n, k, dst, lhs, rhs, dst_cs, dst_rs, lhs_cs, rhs_rs, rhs_cs, alpha, beta,
                 // alpha_status, conj_dst, conj_lhs, conj_rhs, next_lhs)
                 ukr[mr / lanes - 1][nr - 1](
@@ -408,7 +485,7 @@ unsafe fn step_product_ukr<const V: usize>(
                     a.add(r0 * lda + depth),
                     ldc as isize,
                     1,
-                    n as isize,
+                    w as isize,
                     1,
                     lda as isize,
                     alpha,

@@ -92,15 +92,38 @@ pub fn run(samples: usize, include_tiled_on_software: bool) -> Result<Vec<Row>> 
     Ok(rows)
 }
 
-/// The recurrent step product `h·W_hhᵀ` of one LSTM layer at B = 10 on the CPU, its weights
-/// in two layouts: strided (the `[H][G·H]` matrix `Wᵀ`, read 64 columns per product: each
-/// weight row is 4·H floats after the last) and packed as the CPU backend packs them (one
-/// contiguous `[H][64]` matrix per 64 columns, which the prefetchers follow). The paper's layer
-/// (256 units, 1 MiB of weights: in L2 on a 2 MiB core), four of them in turn (4 MiB, past L2
-/// everywhere), and the fidelity configs' layer (64 units).
+/// How `step_products` calls one product.
+#[derive(Clone, Copy)]
+enum StepCall {
+    /// `gemm_raw`, weight rows `ldb` apart
+    Gemm(usize),
+    /// gemm's microkernels directly on panels in strips of this many columns
+    GemmKernels(crate::backend::scalar::Isa, usize),
+    /// `Scalar::step_product` on panels in the machine's strips, as the steps call it
+    Steps,
+}
+
+/// The recurrent step product `h·W_hhᵀ` of one LSTM layer at B = 10 on the CPU, one thread,
+/// its weights in the layouts the CPU backend had: strided (the `[H][G·H]` matrix `Wᵀ`, read
+/// 64 columns per product: each weight row is 4·H floats after the last) through `gemm_raw`;
+/// packed in one contiguous `[H][64]` matrix per 64 columns, through `gemm_raw` and through
+/// gemm's microkernels called directly (sessions 10-19); and `Scalar::step_product` as the
+/// steps call it now (gemm's microkernels, on AVX2 on `[H][16]` strips). The paper's layer (256 units, 1 MiB of
+/// weights: in L2 on a 2 MiB core), four of them in turn (4 MiB, past L2 everywhere), and the
+/// fidelity configs' layer (64 units).
 pub fn step_products(samples: usize) -> Vec<Row> {
-    use crate::backend::scalar::Scalar;
+    use crate::backend::scalar::{Isa, Scalar};
     let (m, cols) = (10, 64);
+    let strip = f32::step_strip();
+    let isa = Isa::detect();
+    let mut calls = vec![
+        ("weights strided [H][4H], gemm".to_string(), StepCall::Gemm(0)),
+        ("weights packed [H][64], gemm".to_string(), StepCall::Gemm(cols)),
+    ];
+    if let Some(isa) = isa {
+        calls.push((format!("[H][64], gemm's {} microkernels", isa.name()), StepCall::GemmKernels(isa, 64)));
+    }
+    calls.push((format!("step_product, [H][{strip}] strips"), StepCall::Steps));
     let mut rows = Vec::new();
     for (k, layers) in [(256usize, 1usize), (256, 4), (64, 1)] {
         let n = 4 * k;
@@ -111,31 +134,46 @@ pub fn step_products(samples: usize) -> Vec<Row> {
         let flops = 2.0 * (m * k * n) as f64;
         // one sample: every layer's product a few times (each reads its own weights), per product
         let reps = (1 << 20) / (layers * k * n);
-        let mut time = |name: &str, offset: &dyn Fn(usize, usize) -> usize, ldb: usize| {
+        for (name, call) in &calls {
+            // where the product of columns c0.. of layer l starts
+            let offset = |l: usize, c0: usize| match call {
+                StepCall::Gemm(0) => l * k * n + c0,
+                _ => (l * n + c0) * k,
+            };
             let t = median_time(
                 || {
                     for _ in 0..reps {
                         for l in 0..layers {
                             for c0 in (0..n).step_by(cols) {
                                 let b = w[offset(l, c0)..].as_ptr();
-                                // SAFETY: every row of B read is inside `w` (both layouts)
+                                let (a, c) = (a.as_ptr(), c.as_mut_ptr());
+                                // SAFETY: every row of B read is inside `w` (every layout)
                                 unsafe {
-                                    f32::gemm_raw(
-                                        m,
-                                        k,
-                                        cols,
-                                        1.0,
-                                        a.as_ptr(),
-                                        k as isize,
-                                        1,
-                                        b,
-                                        ldb as isize,
-                                        1,
-                                        0.0,
-                                        c.as_mut_ptr(),
-                                        cols as isize,
-                                        1,
-                                    )
+                                    match *call {
+                                        StepCall::Gemm(ldb) => {
+                                            let ldb = if ldb == 0 { n } else { ldb } as isize;
+                                            f32::gemm_raw(
+                                                m,
+                                                k,
+                                                cols,
+                                                1.0,
+                                                a,
+                                                k as isize,
+                                                1,
+                                                b,
+                                                ldb,
+                                                1,
+                                                0.0,
+                                                c,
+                                                cols as isize,
+                                                1,
+                                            )
+                                        }
+                                        StepCall::GemmKernels(isa, s) => {
+                                            isa.step_product(m, k, cols, a, k, b, s, c, cols)
+                                        }
+                                        StepCall::Steps => f32::step_product(m, k, cols, a, k, b, strip, c, cols),
+                                    }
                                 }
                             }
                         }
@@ -145,10 +183,13 @@ pub fn step_products(samples: usize) -> Vec<Row> {
                 samples.max(5),
                 0.2,
             ) / (layers * reps) as f64;
-            rows.push(Row { shape: label.clone(), backend: name.into(), ms: t * 1e3, gflops: flops / t / 1e9 });
-        };
-        time("cpu, weights strided [H][4H], 1 thread", &|l, c0| l * k * n + c0, n);
-        time("cpu, weights packed [H][64] per product, 1 thread", &|l, c0| (l * n + c0) * k, cols);
+            rows.push(Row {
+                shape: label.clone(),
+                backend: format!("cpu, {name}, 1 thread"),
+                ms: t * 1e3,
+                gflops: flops / t / 1e9,
+            });
+        }
     }
     rows
 }

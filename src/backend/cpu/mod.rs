@@ -90,16 +90,19 @@ pub struct CpuBackend<T: Scalar = f32> {
 /// How `CpuBackend::packed` lays out recurrent weights `W` (`[M, G·H, H]`) per module, in
 /// blocks of `block` hidden units (the last may be narrower), block `j0..j0 + n` at `G·H·j0`.
 /// Inside a block, each step product's right operand (one per gate and `GEMM_COLS` columns
-/// `c0..c0 + nc`) is a contiguous `[K][nc]` matrix: the product streams it in order, which the
-/// prefetchers follow (with a row stride of G·n floats, 4 KiB at one block of 256 units, each
-/// row was a demand miss).
+/// `c0..c0 + nc`) is a contiguous `[K][nc]` matrix in strips of `sw = Scalar::step_strip()`
+/// columns (`Scalar::step_product`): strip `s0..s0 + w` is a `[K][w]` matrix at `s0·K`. Each
+/// microkernel call then streams one contiguous run, which the prefetchers follow (with a row
+/// stride of G·n floats, 4 KiB at one block of 256 units, each row was a demand miss).
+/// Below, `P(k, u)` is element `(k, u)` of the `[K][nc]` matrix at `p[base..]`:
+/// `p[base + s0·K + k·w + u − s0]` for `u` in strip `s0`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Pack {
     /// `Wᵀ` of the block's units of every gate (the forward product `h·W_hhᵀ`, K = H):
-    /// `p[(g·n + c0)·H + k·nc + u] = W[g·H + j0 + c0 + u][k]`; the field is G.
+    /// `P(k, u) = W[g·H + j0 + c0 + u][k]` at `base = (g·n + c0)·H`; the field is G.
     Forward(usize),
     /// The block's columns of `W` (the backward `da·W_hh`, K = G·H):
-    /// `p[c0·G·H + r·nc + u] = W[r][j0 + c0 + u]`.
+    /// `P(r, u) = W[r][j0 + c0 + u]` at `base = c0·G·H`.
     Backward,
     /// `Wᵀ` whole (block = cols): `p[c·rows + r] = W[r][c]`; a narrow
     /// input's `W_ihᵀ` for the steps that project it themselves (`rnn_layer_forward`).
@@ -215,7 +218,7 @@ impl<T: Scalar> CpuBackend<T> {
         let src = &wd[w.range()];
         let mut data = old.unwrap_or_else(|| Aligned::zeros(src.len()));
         assert_eq!(data.len(), modules * rows * cols, "packed: weights of {modules} modules of {rows}x{cols}");
-        let h = cols;
+        let (h, sw) = (cols, T::step_strip());
         // block `blk` of module `md`, units j0.., is rows·n long (n = its width)
         let fill = |md: usize, blk: usize, d: &mut [T]| {
             let s = &src[md * rows * cols..][..rows * cols];
@@ -232,25 +235,32 @@ impl<T: Scalar> CpuBackend<T> {
                     }
                     Pack::Backward => {
                         let d = &mut d[c0 * rows..][..rows * nc];
-                        for (r, d) in d.chunks_exact_mut(nc).enumerate() {
-                            d.copy_from_slice(&s[r * h + j0 + c0..][..nc]);
+                        for s0 in (0..nc).step_by(sw) {
+                            let w = sw.min(nc - s0);
+                            for (r, d) in d[s0 * rows..][..rows * w].chunks_exact_mut(w).enumerate() {
+                                d.copy_from_slice(&s[r * h + j0 + c0 + s0..][..w]);
+                            }
                         }
                     }
                     Pack::Forward(g) => {
                         for gi in 0..g {
                             let d = &mut d[(gi * n + c0) * h..][..h * nc];
                             #[cfg(target_arch = "x86_64")]
-                            if simd::is_f32::<T>() && simd::Isa::detect() == Some(simd::Isa::Avx512) {
+                            if simd::is_f32::<T>() && simd::Isa::detect() == Some(simd::Isa::Avx512) && sw >= nc {
                                 let units = &s[(gi * h + j0 + c0) * h..][..nc * h];
                                 // SAFETY: the CPU has AVX-512F; the lengths are checked inside
                                 unsafe { simd::transpose(simd::f32s(units), h, nc, h, simd::f32s_mut(d), nc) };
                                 continue;
                             }
-                            // 16 source rows (units) at a time, read along k while they stay in L1
-                            for u0 in (0..nc).step_by(16) {
-                                for k in 0..h {
-                                    for u in u0..(u0 + 16).min(nc) {
-                                        d[k * nc + u] = s[(gi * h + j0 + c0 + u) * h + k];
+                            for s0 in (0..nc).step_by(sw) {
+                                let w = sw.min(nc - s0);
+                                let d = &mut d[s0 * h..][..h * w];
+                                // 16 source rows (units) at a time, read along k while they stay in L1
+                                for u0 in (0..w).step_by(16) {
+                                    for k in 0..h {
+                                        for u in u0..(u0 + 16).min(w) {
+                                            d[k * w + u] = s[(gi * h + j0 + c0 + s0 + u) * h + k];
+                                        }
                                     }
                                 }
                             }

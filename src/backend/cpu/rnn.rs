@@ -418,8 +418,9 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
             }
         }
     }
-    // this task's panel: a [H][nc] matrix per gate and GEMM_COLS columns (`Pack::Forward`)
+    // this task's panel: a [H][nc] matrix per gate and GEMM_COLS columns, in strips (`Pack::Forward`)
     let panel = &ctx.wt[md * h * gh + j0 * gh..][..h * g * n];
+    let strip = T::step_strip();
     for k in 0..g {
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
@@ -432,6 +433,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                     h_prev.as_ptr(),
                     h,
                     panel[(k * n + c0) * h..].as_ptr(),
+                    strip,
                     a[k * n + c0..].as_mut_ptr(),
                     wd * n,
                 )
@@ -722,13 +724,14 @@ fn backward_task_body<T: Scalar, const FMA: bool>(
     if t + 1 < tt {
         let rec = ctx.da.unwrap_or(ctx.dxp);
         let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
-        // this task's panel: a [G·H][nc] matrix per GEMM_COLS columns (`Pack::Backward`)
+        // this task's panel: a [G·H][nc] matrix per GEMM_COLS columns, in strips (`Pack::Backward`)
         let panel = &ctx.w[md * gh * h + j0 * gh..][..gh * n];
+        let strip = T::step_strip();
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
             unsafe {
-                T::step_product(b, gh, nc, src.as_ptr(), gh, panel[c0 * gh..].as_ptr(), dh[c0..].as_mut_ptr(), n)
+                T::step_product(b, gh, nc, src.as_ptr(), gh, panel[c0 * gh..].as_ptr(), strip, dh[c0..].as_mut_ptr(), n)
             };
         }
     } else {
