@@ -95,10 +95,12 @@ pub fn run(samples: usize, include_tiled_on_software: bool) -> Result<Vec<Row>> 
 /// How `step_products` calls one product.
 #[derive(Clone, Copy)]
 enum StepCall {
-    /// `gemm_raw`, weight rows `ldb` apart
-    Gemm(usize),
-    /// gemm's microkernels directly on panels in strips of this many columns
-    GemmKernels(crate::backend::scalar::Isa, usize),
+    /// `gemm_raw` on the `[H][G·H]` matrix `Wᵀ` (rows G·H apart)
+    Strided,
+    /// `gemm_raw` on a packed `[H][64]` panel
+    Packed,
+    /// gemm's microkernels directly on a packed `[H][64]` panel (one strip), as before session 20
+    WholePanel(crate::backend::scalar::Isa),
     /// `Scalar::step_product` on panels in the machine's strips, as the steps call it
     Steps,
 }
@@ -107,21 +109,23 @@ enum StepCall {
 /// its weights in the layouts the CPU backend had: strided (the `[H][G·H]` matrix `Wᵀ`, read
 /// 64 columns per product: each weight row is 4·H floats after the last) through `gemm_raw`;
 /// packed in one contiguous `[H][64]` matrix per 64 columns, through `gemm_raw` and through
-/// gemm's microkernels called directly (sessions 10-19); and `Scalar::step_product` as the
-/// steps call it now (gemm's microkernels, on AVX2 on `[H][16]` strips). The paper's layer (256 units, 1 MiB of
-/// weights: in L2 on a 2 MiB core), four of them in turn (4 MiB, past L2 everywhere), and the
-/// fidelity configs' layer (64 units).
+/// gemm's microkernels called directly (sessions 10-19; left out on AVX-512, where it is the
+/// next row); and `Scalar::step_product` as the steps call it now (gemm's microkernels, on
+/// AVX2 on `[H][16]` strips). The paper's layer (256 units, 1 MiB of weights: in L2 on a 2 MiB
+/// core), four of them in turn (4 MiB, past L2 everywhere), and the fidelity configs' layer
+/// (64 units).
 pub fn step_products(samples: usize) -> Vec<Row> {
     use crate::backend::scalar::{Isa, Scalar};
     let (m, cols) = (10, 64);
     let strip = f32::step_strip();
     let isa = Isa::detect();
     let mut calls = vec![
-        ("weights strided [H][4H], gemm".to_string(), StepCall::Gemm(0)),
-        ("weights packed [H][64], gemm".to_string(), StepCall::Gemm(cols)),
+        ("weights strided [H][4H], gemm".to_string(), StepCall::Strided),
+        ("weights packed [H][64], gemm".to_string(), StepCall::Packed),
     ];
-    if let Some(isa) = isa {
-        calls.push((format!("[H][64], gemm's {} microkernels", isa.name()), StepCall::GemmKernels(isa, 64)));
+    // where the strips are whole panels (AVX-512), this is the `Steps` row
+    if let Some(isa) = isa.filter(|_| strip < cols) {
+        calls.push((format!("[H][64], gemm's {} microkernels", isa.name()), StepCall::WholePanel(isa)));
     }
     calls.push((format!("step_product, [H][{strip}] strips"), StepCall::Steps));
     let mut rows = Vec::new();
@@ -137,7 +141,7 @@ pub fn step_products(samples: usize) -> Vec<Row> {
         for (name, call) in &calls {
             // where the product of columns c0.. of layer l starts
             let offset = |l: usize, c0: usize| match call {
-                StepCall::Gemm(0) => l * k * n + c0,
+                StepCall::Strided => l * k * n + c0,
                 _ => (l * n + c0) * k,
             };
             let t = median_time(
@@ -150,8 +154,8 @@ pub fn step_products(samples: usize) -> Vec<Row> {
                                 // SAFETY: every row of B read is inside `w` (every layout)
                                 unsafe {
                                     match *call {
-                                        StepCall::Gemm(ldb) => {
-                                            let ldb = if ldb == 0 { n } else { ldb } as isize;
+                                        StepCall::Strided | StepCall::Packed => {
+                                            let ldb = if matches!(call, StepCall::Strided) { n } else { cols } as isize;
                                             f32::gemm_raw(
                                                 m,
                                                 k,
@@ -169,8 +173,8 @@ pub fn step_products(samples: usize) -> Vec<Row> {
                                                 1,
                                             )
                                         }
-                                        StepCall::GemmKernels(isa, s) => {
-                                            isa.step_product(m, k, cols, a, k, b, s, c, cols)
+                                        StepCall::WholePanel(isa) => {
+                                            isa.step_product(m, k, cols, a, k, b, cols, c, cols)
                                         }
                                         StepCall::Steps => f32::step_product(m, k, cols, a, k, b, strip, c, cols),
                                     }

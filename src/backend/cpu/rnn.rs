@@ -302,6 +302,8 @@ struct Fwd<'a, T> {
     bias: &'a [T],
     /// packed `W_hhᵀ` (`Pack::Forward`)
     wt: &'a [T],
+    /// its panels' strip width (`Scalar::step_strip`, read once per unroll)
+    strip: usize,
     hs: Shared<T>,
     cs: Option<Shared<T>>,
     cache: Option<Shared<T>>,
@@ -361,6 +363,7 @@ pub(super) fn forward<T: Scalar>(
         input: folded,
         bias: &bias[f.b_hh.range()],
         wt: &wt,
+        strip: T::step_strip(),
         hs: Shared::new(&mut hs[f.hs.range()]),
         cs: cs.as_mut().map(|c| Shared::new(&mut c[f.cs.unwrap().range()])),
         cache: cache.as_mut().map(|c| Shared::new(&mut c[f.cache.unwrap().range()])),
@@ -420,7 +423,6 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     }
     // this task's panel: a [H][nc] matrix per gate and GEMM_COLS columns, in strips (`Pack::Forward`)
     let panel = &ctx.wt[md * h * gh + j0 * gh..][..h * g * n];
-    let strip = T::step_strip();
     for k in 0..g {
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
@@ -433,7 +435,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                     h_prev.as_ptr(),
                     h,
                     panel[(k * n + c0) * h..].as_ptr(),
-                    strip,
+                    ctx.strip,
                     a[k * n + c0..].as_mut_ptr(),
                     wd * n,
                 )
@@ -631,6 +633,8 @@ struct Bwd<'a, T> {
     mask: Option<&'a [T]>,
     /// packed `W_hh` (`Pack::Backward`)
     w: &'a [T],
+    /// its panels' strip width (`Scalar::step_strip`, read once per unroll)
+    strip: usize,
     hs: &'a [T],
     cs: Option<&'a [T]>,
     cache: &'a [T],
@@ -673,6 +677,7 @@ pub(super) fn backward<T: Scalar>(
         dh_out: &dh_out[g.dh_out.range()],
         mask: mask.as_ref().map(|v| &v[g.mask.unwrap().range()]),
         w: &w,
+        strip: T::step_strip(),
         hs: &hs[g.hs.range()],
         cs: cs.as_ref().map(|v| &v[g.cs.unwrap().range()]),
         cache: &cache[g.cache.range()],
@@ -726,12 +731,21 @@ fn backward_task_body<T: Scalar, const FMA: bool>(
         let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
         // this task's panel: a [G·H][nc] matrix per GEMM_COLS columns, in strips (`Pack::Backward`)
         let panel = &ctx.w[md * gh * h + j0 * gh..][..gh * n];
-        let strip = T::step_strip();
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
             unsafe {
-                T::step_product(b, gh, nc, src.as_ptr(), gh, panel[c0 * gh..].as_ptr(), strip, dh[c0..].as_mut_ptr(), n)
+                T::step_product(
+                    b,
+                    gh,
+                    nc,
+                    src.as_ptr(),
+                    gh,
+                    panel[c0 * gh..].as_ptr(),
+                    ctx.strip,
+                    dh[c0..].as_mut_ptr(),
+                    n,
+                )
             };
         }
     } else {
