@@ -3,6 +3,7 @@
 
 pub mod act;
 pub mod kernels;
+pub mod peak;
 pub mod rnn;
 pub mod torch;
 pub mod update;

@@ -2,12 +2,15 @@
 //! episodes of T=200 steps, LSTM 2x256, MLPs 256x256; MLP agents: 100 transitions), medians.
 //! With `--seeds N`, also N seeds batched in one agent against one seed, timed side by side
 //! (on wgpu with the dispatches and submissions per update). `--size small` uses the CI
-//! learning test's networks (LSTM 1x32, MLPs 64x64).
+//! learning test's networks (LSTM 1x32, MLPs 64x64). CPU rows also give an update's GFLOP
+//! (its products' multiply-adds, counted) and the GFLOP/s that makes, as a share of this
+//! machine's FMA peak measured at the row's threads (`peak`): how much headroom is left.
 
 use anyhow::Result;
 
 use super::median_time_paired;
 use crate::algo::{AgentConfig, Layout, Learners, Rule, ALGOS};
+use crate::backend::cpu::count::multiply_adds;
 use crate::backend::cpu::CpuBackend;
 use crate::backend::device;
 use crate::backend::gpu::GpuBackend;
@@ -45,6 +48,9 @@ pub struct Row {
     pub single_ms: Option<f64>,
     /// wgpu: dispatches, submissions, readbacks and KiB up / down per update.
     pub counts: Option<Counts>,
+    /// CPU backend: GFLOP per update (2 x its products' multiply-adds, counted in one cycle
+    /// after the timed ones).
+    pub gflop: Option<f64>,
 }
 
 /// What one update costs a wgpu device besides arithmetic (per update, averaged over a cycle).
@@ -166,7 +172,8 @@ fn check_finite<B: Backend>(be: &B, agent: &Learners<B>) -> Result<()> {
 /// Median ms per update (of all seeds together). Each timed call runs one full cycle of
 /// updates, so the median is the average update, not the shorter critic-only one. With
 /// `torch`, PyTorch's update of the same agent (at the pool's thread count) is sampled in
-/// between ours (`median_time_paired`), and its median comes back too.
+/// between ours (`median_time_paired`), and its median comes back too. With `count` (the CPU
+/// backend), one more cycle, untimed, counts the GFLOP of an update.
 #[allow(clippy::too_many_arguments)]
 fn time_update<B: Backend>(
     be: &B,
@@ -178,7 +185,8 @@ fn time_update<B: Backend>(
     layout: Layout,
     samples: usize,
     mut torch: Option<&mut super::torch::Torch>,
-) -> Result<(f64, Option<f64>)> {
+    count: bool,
+) -> Result<(f64, Option<f64>, Option<f64>)> {
     let (mut agent, bts, cycle) = setup(be, algo, t, size, seeds, layout)?;
     if let Some(tc) = torch.as_deref_mut() {
         tc.prepare_update(algo, t, size.name(), rayon::current_num_threads())?;
@@ -190,8 +198,15 @@ fn time_update<B: Backend>(
         1.0,
         torch.map(|tc| || tc.sample()),
     )?;
+    let gflop = count.then(|| {
+        let ((), macs) = multiply_adds(|| {
+            cycle_updates(be, &mut agent, &bts, cycle);
+            be.flush();
+        });
+        2.0 * macs as f64 / 1e9 / cycle as f64
+    });
     check_finite(be, &agent)?;
-    Ok((s * 1e3 / cycle as f64, theirs.map(|s| s * 1e3)))
+    Ok((s * 1e3 / cycle as f64, theirs.map(|s| s * 1e3), gflop))
 }
 
 /// What an update costs on wgpu besides arithmetic (one cycle after a warm-up cycle).
@@ -221,6 +236,8 @@ pub struct Report {
     pub machine: String,
     /// Load averages (1 min) before and after.
     pub load: (f64, f64),
+    /// The CPU's FMA peak (`peak::fma_gflops`) at each thread count of the CPU rows.
+    pub peaks: Vec<(usize, f64)>,
 }
 
 /// `algos` (default: all) at T=200 (and RSAC at T=50) on the CPU backend at each of `threads`
@@ -266,8 +283,8 @@ pub fn run(
     for (algo, t) in cases {
         if cpu {
             for &th in threads {
-                let (single, torch_ms) = super::torch::with_threads(th, || {
-                    time_update(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples, torch.as_mut())
+                let (single, torch_ms, gflop) = super::torch::with_threads(th, || {
+                    time_update(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples, torch.as_mut(), true)
                 })??;
                 rows.push(Row {
                     algo: algo.clone(),
@@ -279,11 +296,12 @@ pub fn run(
                     ms: single,
                     single_ms: None,
                     counts: None,
+                    gflop,
                 });
                 // both seed layouts (`train` picks per-seed on the CPU)
                 for layout in if seeds > 1 { vec![Layout::Batched, Layout::PerSeed] } else { vec![] } {
-                    let ms = super::torch::with_threads(th, || {
-                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, layout, samples, None).map(|(ms, _)| ms)
+                    let (ms, _, gflop) = super::torch::with_threads(th, || {
+                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, layout, samples, None, true)
                     })??;
                     let how = if layout == Layout::Batched { "batched" } else { "per seed" };
                     rows.push(Row {
@@ -296,6 +314,7 @@ pub fn run(
                         ms,
                         single_ms: Some(single),
                         counts: None,
+                        gflop,
                     });
                 }
             }
@@ -304,7 +323,7 @@ pub fn run(
             let name = format!("{} ({:?})", g.adapter_info().name, g.adapter_info().backend);
             let mut single = None;
             for n in if seeds > 1 { vec![1, seeds] } else { vec![1] } {
-                let ms = time_update(g, &|| g.sync(), &algo, t, size, n, Layout::Batched, samples, None)?.0;
+                let ms = time_update(g, &|| g.sync(), &algo, t, size, n, Layout::Batched, samples, None, false)?.0;
                 let counts = count_update(g, &algo, t, size, n)?;
                 rows.push(Row {
                     algo: algo.clone(),
@@ -316,16 +335,24 @@ pub fn run(
                     ms,
                     single_ms: single,
                     counts: Some(counts),
+                    gflop: None,
                 });
                 single = Some(ms);
             }
         }
     }
+    // measured last, so that the rows' samples do not wait for it
+    let peaks = if cpu {
+        threads.iter().filter_map(|&th| super::peak::fma_gflops(th).map(|p| (th, p))).collect()
+    } else {
+        vec![]
+    };
     Ok(Report {
         rows,
         torch: torch.as_ref().map(|t| t.describe()),
         machine: super::torch::machine(),
         load: (load0, super::load_average()),
+        peaks,
     })
 }
 
@@ -339,7 +366,7 @@ pub fn table(rep: &Report, size: Size) -> String {
     let measured = rep.torch.is_some();
     let tcol = if measured { "PyTorch ms" } else { "PyTorch ms, recorded elsewhere" };
     s += &format!(
-        "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10} | {:>8} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
+        "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10} | {:>8} | {:>6} | {:>16} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
         "algo",
         "T",
         "backend",
@@ -347,6 +374,8 @@ pub fn table(rep: &Report, size: Size) -> String {
         "seeds",
         "ms/update",
         "ms/seed",
+        "GFLOP",
+        "GFLOP/s (peak)",
         "vs seeds one by one",
         "dispatches",
         "submits",
@@ -357,7 +386,7 @@ pub fn table(rep: &Report, size: Size) -> String {
         w = tcol.len()
     );
     s += &format!(
-        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
+        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
         "-".repeat(12),
         "-".repeat(6),
         "-".repeat(28),
@@ -365,6 +394,8 @@ pub fn table(rep: &Report, size: Size) -> String {
         "-".repeat(7),
         "-".repeat(12),
         "-".repeat(10),
+        "-".repeat(8),
+        "-".repeat(18),
         "-".repeat(20),
         "-".repeat(12),
         "-".repeat(9),
@@ -383,8 +414,16 @@ pub fn table(rep: &Report, size: Size) -> String {
             }
             None => ("-".into(), "-".into()),
         };
+        // achieved GFLOP/s, and as a share of the measured FMA peak at the row's threads
+        let rate = r.gflop.map(|g| {
+            let per_s = g / (r.ms / 1e3);
+            match r.threads.and_then(|th| rep.peaks.iter().find(|p| p.0 == th)) {
+                Some(&(_, peak)) => format!("{per_s:.1} ({:.0} %)", 100.0 * per_s / peak),
+                None => format!("{per_s:.1}"),
+            }
+        });
         s += &format!(
-            "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10.1} | {:>8.1} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
+            "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10.1} | {:>8.1} | {:>6} | {:>16} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
             r.algo,
             t,
             r.backend,
@@ -392,6 +431,8 @@ pub fn table(rep: &Report, size: Size) -> String {
             r.seeds,
             r.ms,
             r.ms / r.seeds as f64,
+            r.gflop.map(|g| if g < 1.0 { format!("{g:.3}") } else { format!("{g:.1}") }).unwrap_or("-".into()),
+            rate.unwrap_or("-".into()),
             r.single_ms.map(|one| format!("{:.2}x", r.ms / (one * r.seeds as f64))).unwrap_or("-".into()),
             opt(r.counts.map(|c| c.dispatches), 0),
             opt(r.counts.map(|c| c.submits), 1),
@@ -403,6 +444,13 @@ pub fn table(rep: &Report, size: Size) -> String {
         );
     }
     s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here.\n";
+    if !rep.peaks.is_empty() {
+        let peaks: Vec<String> = rep.peaks.iter().map(|(th, p)| format!("{p:.0} GFLOP/s on {th}")).collect();
+        s += &format!(
+            "GFLOP: 2 x the multiply-adds of an update's products (CPU backend, counted); peak: FMA loops measured here on \nthe rows' threads at once ({}).\n",
+            peaks.join(", ")
+        );
+    }
     match &rep.torch {
         Some(d) => s += &format!("{d}, its samples interleaved with rocp-gpu's (ABBA); rocp / torch below 1: rocp-gpu is faster.\n"),
         None => s += "PyTorch not available here (--torch PYTHON): its figures (2 threads) were recorded on another machine\n(2-core Xeon 2.6 GHz, 2 MB L2 per core, issue 5), not measured here, so no ratio is computed.\n",

@@ -6,6 +6,7 @@
 //! threading; chosen over `matrixmultiply` by measurement, see BENCHMARKS.md). Recurrent
 //! unrolls cut each step into tasks for rayon's threads (`rnn.rs`).
 
+pub mod count;
 mod losses;
 mod rnn;
 // the f32 AVX-512 and AVX2 gate loops (unused on other architectures)
@@ -405,6 +406,7 @@ impl<T: Scalar> Backend for CpuBackend<T> {
         let mut od = out.w();
         let beta = if g.accumulate { T::ONE } else { T::ZERO };
         let (m, n, k) = (geo.m, geo.n, geo.k);
+        count::add(geo.modules * m * n * k);
         let (ad, bd) = (&ad[..], &bd[..]);
         // module md's product into its output block `c`
         let one = |md: usize, c: &mut [T]| {

@@ -423,6 +423,8 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
     }
     // this task's panel: a [H][nc] matrix per gate and GEMM_COLS columns, in strips (`Pack::Forward`)
     let panel = &ctx.wt[md * h * gh + j0 * gh..][..h * g * n];
+    // counted where they run, so that `multiply_adds` also checks that the tasks cover every unit once
+    super::count::add(b * (h + ctx.input.as_ref().map_or(0, |i| i.width)) * g * n);
     for k in 0..g {
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
@@ -731,6 +733,7 @@ fn backward_task_body<T: Scalar, const FMA: bool>(
         let src = unsafe { rec.get((md * tt + t + 1) * b * gh, b * gh) };
         // this task's panel: a [G·H][nc] matrix per GEMM_COLS columns, in strips (`Pack::Backward`)
         let panel = &ctx.w[md * gh * h + j0 * gh..][..gh * n];
+        super::count::add(b * gh * n);
         for c0 in (0..n).step_by(GEMM_COLS) {
             let nc = GEMM_COLS.min(n - c0);
             // SAFETY: bounds are the shapes check_backward verified; `dh` is this thread's scratch.
