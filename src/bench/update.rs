@@ -51,6 +51,9 @@ pub struct Row {
     /// CPU backend: GFLOP per update (2 x its products' multiply-adds, counted in one cycle
     /// after the timed ones).
     pub gflop: Option<f64>,
+    /// CPU backend: the FMA peak at the row's threads (`peak::fma_gflops`), measured right after
+    /// its samples (a VM's clock drifts by 10 % from minute to minute).
+    pub peak: Option<f64>,
 }
 
 /// What one update costs a wgpu device besides arithmetic (per update, averaged over a cycle).
@@ -236,8 +239,6 @@ pub struct Report {
     pub machine: String,
     /// Load averages (1 min) before and after.
     pub load: (f64, f64),
-    /// The CPU's FMA peak (`peak::fma_gflops`) at each thread count of the CPU rows.
-    pub peaks: Vec<(usize, f64)>,
 }
 
 /// `algos` (default: all) at T=200 (and RSAC at T=50) on the CPU backend at each of `threads`
@@ -297,6 +298,7 @@ pub fn run(
                     single_ms: None,
                     counts: None,
                     gflop,
+                    peak: super::peak::fma_gflops(th),
                 });
                 // both seed layouts (`train` picks per-seed on the CPU)
                 for layout in if seeds > 1 { vec![Layout::Batched, Layout::PerSeed] } else { vec![] } {
@@ -315,6 +317,7 @@ pub fn run(
                         single_ms: Some(single),
                         counts: None,
                         gflop,
+                        peak: super::peak::fma_gflops(th),
                     });
                 }
             }
@@ -336,23 +339,17 @@ pub fn run(
                     single_ms: single,
                     counts: Some(counts),
                     gflop: None,
+                    peak: None,
                 });
                 single = Some(ms);
             }
         }
     }
-    // measured last, so that the rows' samples do not wait for it
-    let peaks = if cpu {
-        threads.iter().filter_map(|&th| super::peak::fma_gflops(th).map(|p| (th, p))).collect()
-    } else {
-        vec![]
-    };
     Ok(Report {
         rows,
         torch: torch.as_ref().map(|t| t.describe()),
         machine: super::torch::machine(),
         load: (load0, super::load_average()),
-        peaks,
     })
 }
 
@@ -417,8 +414,8 @@ pub fn table(rep: &Report, size: Size) -> String {
         // achieved GFLOP/s, and as a share of the measured FMA peak at the row's threads
         let rate = r.gflop.map(|g| {
             let per_s = g / (r.ms / 1e3);
-            match r.threads.and_then(|th| rep.peaks.iter().find(|p| p.0 == th)) {
-                Some(&(_, peak)) => format!("{per_s:.1} ({:.0} %)", 100.0 * per_s / peak),
+            match r.peak {
+                Some(peak) => format!("{per_s:.1} ({:.0} %)", 100.0 * per_s / peak),
                 None => format!("{per_s:.1}"),
             }
         });
@@ -444,11 +441,10 @@ pub fn table(rep: &Report, size: Size) -> String {
         );
     }
     s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here.\n";
-    if !rep.peaks.is_empty() {
-        let peaks: Vec<String> = rep.peaks.iter().map(|(th, p)| format!("{p:.0} GFLOP/s on {th}")).collect();
+    let peaks: Vec<f64> = rows.iter().filter_map(|r| r.peak.map(|p| p / r.threads.unwrap_or(1) as f64)).collect();
+    if let (Some(lo), Some(hi)) = (peaks.iter().copied().reduce(f64::min), peaks.iter().copied().reduce(f64::max)) {
         s += &format!(
-            "GFLOP: 2 x the multiply-adds of an update's products (CPU backend, counted); peak: FMA loops measured here on \nthe rows' threads at once ({}).\n",
-            peaks.join(", ")
+            "GFLOP: 2 x the multiply-adds of an update's products (CPU backend, counted); peak: FMA loops on the row's threads\nat once, measured right after its samples ({lo:.0}-{hi:.0} GFLOP/s per thread).\n"
         );
     }
     match &rep.torch {
