@@ -226,7 +226,15 @@ mod x86 {
         }
     }
 
-    /// The activations, for either ISA.
+    /// The activations, for either ISA, on `K` vectors at once: each step of the arithmetic
+    /// runs across all `K` before the next, so that `K` independent dependency chains are in
+    /// flight. One vector's chain (exp, division, the cell state, tanh) is ~100 cycles of
+    /// latency for ~35 of work, and the out-of-order window did not reach the next vector's.
+    /// `gates` takes 4 at a time: on a Zen 3 (AVX2) the LSTM gates of a task with its data in
+    /// L1 went from 33 to 20.5 ns per 8 units (2 and 8 at a time: 25-28); inside an update,
+    /// where loads and stores bound them too, their share of the fidelity-size RDPG update fell
+    /// from 8.5 to 7.2 % and of the paper-size RSAC update not at all (session 21). Every lane
+    /// does the same operations as with `K = 1`, so results do not depend on `K` (bit for bit).
     mod act {
         use super::Lanes;
 
@@ -234,39 +242,62 @@ mod x86 {
         /// (relative error 2e-8 before rounding), scaled by 2ⁿ. u is clamped to
         /// `[L::EXP_LO, L::EXP_HI]`; NaN passes.
         #[inline(always)]
-        pub unsafe fn exp<L: Lanes>(u: L::V) -> L::V {
-            let u = L::max(L::splat(L::EXP_LO), L::min(L::splat(L::EXP_HI), u));
-            let n = L::round(L::mul(u, L::splat(std::f32::consts::LOG2_E)));
-            let r = L::fnmadd(n, L::splat(0.693_359_4), u);
-            let r = L::fnmadd(n, L::splat(-2.121_944_4e-4), r);
-            let mut p = L::splat(1.394_858_1e-3);
-            for c in [8.375_129e-3, 4.166_621_7e-2, 0.166_664_15, 0.5, 1.0, 1.0] {
-                p = L::fmadd(p, r, L::splat(c));
+        pub unsafe fn exp<L: Lanes, const K: usize>(u: [L::V; K]) -> [L::V; K] {
+            let (mut n, mut r, mut p) = ([L::zero(); K], [L::zero(); K], [L::splat(1.394_858_1e-3); K]);
+            for q in 0..K {
+                let u = L::max(L::splat(L::EXP_LO), L::min(L::splat(L::EXP_HI), u[q]));
+                n[q] = L::round(L::mul(u, L::splat(std::f32::consts::LOG2_E)));
+                r[q] = L::fnmadd(n[q], L::splat(-2.121_944_4e-4), L::fnmadd(n[q], L::splat(0.693_359_4), u));
             }
-            L::scale2(p, n)
+            for c in [8.375_129e-3, 4.166_621_7e-2, 0.166_664_15, 0.5, 1.0, 1.0] {
+                for q in 0..K {
+                    p[q] = L::fmadd(p[q], r[q], L::splat(c));
+                }
+            }
+            for q in 0..K {
+                p[q] = L::scale2(p[q], n[q]);
+            }
+            p
         }
 
         #[inline(always)]
-        pub unsafe fn sigmoid<L: Lanes>(z: L::V) -> L::V {
-            L::recip(L::add(L::splat(1.0), exp::<L>(L::sub(L::zero(), z))))
+        pub unsafe fn sigmoid<L: Lanes, const K: usize>(z: [L::V; K]) -> [L::V; K] {
+            let mut e = [L::zero(); K];
+            for q in 0..K {
+                e[q] = L::sub(L::zero(), z[q]);
+            }
+            let mut e = exp::<L, K>(e);
+            for v in e.iter_mut() {
+                *v = L::recip(L::add(L::splat(1.0), *v));
+            }
+            e
         }
 
         /// tanh as the odd degree-13 / even degree-6 rational function of Eigen's `ptanh_float`,
         /// on x clamped to ±7.905 (where it reaches 1 in f32): relative error about 2.5 ulp on the
         /// whole line, near 0 included (3.1e-7 at worst), with one division.
         #[inline(always)]
-        pub unsafe fn tanh<L: Lanes>(x: L::V) -> L::V {
-            let x = L::max(L::splat(-7.905_311), L::min(L::splat(7.905_311), x));
-            let x2 = L::mul(x, x);
-            let mut p = L::splat(-2.760_768_5e-16);
+        pub unsafe fn tanh<L: Lanes, const K: usize>(x: [L::V; K]) -> [L::V; K] {
+            let (mut xs, mut x2) = ([L::zero(); K], [L::zero(); K]);
+            let (mut p, mut q2) = ([L::splat(-2.760_768_5e-16); K], [L::splat(1.198_258_4e-6); K]);
+            for q in 0..K {
+                xs[q] = L::max(L::splat(-7.905_311), L::min(L::splat(7.905_311), x[q]));
+                x2[q] = L::mul(xs[q], xs[q]);
+            }
             for c in [2.000_188e-13, -8.604_672e-11, 5.122_297e-8, 1.485_722_4e-5, 6.372_619_3e-4, 4.893_524_6e-3] {
-                p = L::fmadd(x2, p, L::splat(c));
+                for q in 0..K {
+                    p[q] = L::fmadd(x2[q], p[q], L::splat(c));
+                }
             }
-            let mut q = L::splat(1.198_258_4e-6);
             for c in [1.185_347_1e-4, 2.268_434_6e-3, 4.893_525e-3] {
-                q = L::fmadd(x2, q, L::splat(c));
+                for q in 0..K {
+                    q2[q] = L::fmadd(x2[q], q2[q], L::splat(c));
+                }
             }
-            L::div(L::mul(x, p), q)
+            for q in 0..K {
+                p[q] = L::div(L::mul(xs[q], p[q]), q2[q]);
+            }
+            p
         }
     }
 
@@ -459,61 +490,98 @@ mod x86 {
                     L::load($s.as_ptr().add($i), $m)
                 };
             }
-            // x + bias + a of gate k (`pre`'s order)
+            // x + bias + a of gate k (`pre`'s order) at each of the group's `(row, unit)`s
             macro_rules! z {
-                ($r:expr, $k:expr, $j:expr, $m:expr) => {{
-                    let (r, k, j, m): (usize, usize, usize, Option<L::M>) = ($r, $k, $j, $m);
-                    L::add(
-                        L::add(input.lanes::<L>(r, k, j, m), ld!(bias, k * gate + j, m)),
-                        ld!(a, r * a_row + k * n + j, m),
-                    )
+                ($kk:expr, $at:expr, $k:expr, $m:expr) => {{
+                    let (k, m): (usize, Option<L::M>) = ($k, $m);
+                    let mut v = [L::zero(); $kk];
+                    for (q, &(r, j)) in $at.iter().enumerate() {
+                        v[q] = L::add(
+                            L::add(input.lanes::<L>(r, k, j, m), ld!(bias, k * gate + j, m)),
+                            ld!(a, r * a_row + k * n + j, m),
+                        );
+                    }
+                    v
                 }};
             }
-            // lanes j.. of row r
+            // a group of `$kk` vectors, lanes j.. of row r each: `at: [(r, j); $kk]`
             macro_rules! units {
-                ($r:expr, $j:expr, $m:expr) => {{
-                    let (r, j, m): (usize, usize, Option<L::M>) = ($r, $j, $m);
+                ($kk:expr, $at:expr, $m:expr) => {{
+                    let (at, m): ([(usize, usize); $kk], Option<L::M>) = ($at, $m);
                     match cell {
                         Cell::Lstm => {
-                            let (i, f, gg, o) = (
-                                sigmoid::<L>(z!(r, 0, j, m)),
-                                sigmoid::<L>(z!(r, 1, j, m)),
-                                tanh::<L>(z!(r, 2, j, m)),
-                                sigmoid::<L>(z!(r, 3, j, m)),
-                            );
-                            let cj = L::add(L::mul(f, ld!(prev, r * state_row + j, m)), L::mul(i, gg));
-                            c.unwrap_unchecked().store::<L>(r, j, m, cj);
-                            h.store::<L>(r, j, m, L::mul(o, tanh::<L>(cj)));
-                            if let Some(cc) = cache {
-                                for (k, v) in [i, f, gg, o].into_iter().enumerate() {
-                                    cc.store::<L>(r, k * gate + j, m, v);
+                            let i = sigmoid::<L, $kk>(z!($kk, at, 0, m));
+                            let f = sigmoid::<L, $kk>(z!($kk, at, 1, m));
+                            let gg = tanh::<L, $kk>(z!($kk, at, 2, m));
+                            let o = sigmoid::<L, $kk>(z!($kk, at, 3, m));
+                            let mut cj = [L::zero(); $kk];
+                            for (q, &(r, j)) in at.iter().enumerate() {
+                                cj[q] = L::add(L::mul(f[q], ld!(prev, r * state_row + j, m)), L::mul(i[q], gg[q]));
+                                c.unwrap_unchecked().store::<L>(r, j, m, cj[q]);
+                            }
+                            let tc = tanh::<L, $kk>(cj);
+                            for (q, &(r, j)) in at.iter().enumerate() {
+                                h.store::<L>(r, j, m, L::mul(o[q], tc[q]));
+                                if let Some(cc) = cache {
+                                    for (k, v) in [i[q], f[q], gg[q], o[q]].into_iter().enumerate() {
+                                        cc.store::<L>(r, k * gate + j, m, v);
+                                    }
                                 }
                             }
                         }
                         Cell::Gru => {
-                            let (rg, zg) = (sigmoid::<L>(z!(r, 0, j, m)), sigmoid::<L>(z!(r, 1, j, m)));
-                            let rec = L::add(ld!(bias, 2 * gate + j, m), ld!(a, r * a_row + 2 * n + j, m));
-                            let nn = tanh::<L>(L::add(input.lanes::<L>(r, 2, j, m), L::mul(rg, rec)));
-                            let hp = ld!(prev, r * state_row + j, m);
-                            let hj = L::add(L::mul(L::sub(L::splat(1.0), zg), nn), L::mul(zg, hp));
-                            h.store::<L>(r, j, m, hj);
-                            if let Some(cc) = cache {
-                                for (k, v) in [rg, zg, nn, rec].into_iter().enumerate() {
-                                    cc.store::<L>(r, k * gate + j, m, v);
+                            let rg = sigmoid::<L, $kk>(z!($kk, at, 0, m));
+                            let zg = sigmoid::<L, $kk>(z!($kk, at, 1, m));
+                            let (mut rec, mut pre) = ([L::zero(); $kk], [L::zero(); $kk]);
+                            for (q, &(r, j)) in at.iter().enumerate() {
+                                rec[q] = L::add(ld!(bias, 2 * gate + j, m), ld!(a, r * a_row + 2 * n + j, m));
+                                pre[q] = L::add(input.lanes::<L>(r, 2, j, m), L::mul(rg[q], rec[q]));
+                            }
+                            let nn = tanh::<L, $kk>(pre);
+                            for (q, &(r, j)) in at.iter().enumerate() {
+                                let hp = ld!(prev, r * state_row + j, m);
+                                let hj = L::add(L::mul(L::sub(L::splat(1.0), zg[q]), nn[q]), L::mul(zg[q], hp));
+                                h.store::<L>(r, j, m, hj);
+                                if let Some(cc) = cache {
+                                    for (k, v) in [rg[q], zg[q], nn[q], rec[q]].into_iter().enumerate() {
+                                        cc.store::<L>(r, k * gate + j, m, v);
+                                    }
                                 }
                             }
                         }
-                        Cell::Vrnn => h.store::<L>(r, j, m, tanh::<L>(z!(r, 0, j, m))),
+                        Cell::Vrnn => {
+                            let t = tanh::<L, $kk>(z!($kk, at, 0, m));
+                            for (q, &(r, j)) in at.iter().enumerate() {
+                                h.store::<L>(r, j, m, t[q]);
+                            }
+                        }
                     }
                 }};
             }
+            // the whole vectors of every row, GROUP at a time (row-major, a group may span
+            // rows), the rest one by one; then each row's masked tail
+            const GROUP: usize = 4;
             let whole = n - n % L::N;
-            for r in 0..rows {
-                for j in (0..whole).step_by(L::N) {
-                    units!(r, j, None);
+            let next = |(r, j): (usize, usize)| if j + L::N < whole { (r, j + L::N) } else { (r + 1, 0) };
+            let (mut at, mut left) = ((0, 0), rows * (whole / L::N));
+            while left >= GROUP {
+                let mut group = [at; GROUP];
+                for q in 1..GROUP {
+                    group[q] = next(group[q - 1]);
                 }
-                if whole < n {
-                    units!(r, whole, Some(L::tail(n - whole)));
+                units!(GROUP, group, None);
+                at = next(group[GROUP - 1]);
+                left -= GROUP;
+            }
+            while left > 0 {
+                units!(1, [at], None);
+                at = next(at);
+                left -= 1;
+            }
+            if whole < n {
+                let m = L::tail(n - whole);
+                for r in 0..rows {
+                    units!(1, [(r, whole)], Some(m));
                 }
             }
         }
@@ -602,9 +670,9 @@ mod x86 {
                 unsafe {
                     let v = L::load(xs.as_ptr(), None);
                     let y = match which {
-                        0 => act::exp::<L>(v),
-                        1 => act::sigmoid::<L>(v),
-                        _ => act::tanh::<L>(v),
+                        0 => act::exp::<L, 1>([v])[0],
+                        1 => act::sigmoid::<L, 1>([v])[0],
+                        _ => act::tanh::<L, 1>([v])[0],
                     };
                     L::store(os.as_mut_ptr(), None, y);
                 }
