@@ -489,6 +489,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             BenchWhat::Kernels { samples, all_kernels } => {
                 let rows = bench::kernels::run(samples.max(1), all_kernels)?;
                 print!("{}", bench::kernels::table(&rows));
+                print!("{}", bench::kernels::gates_table());
             }
         },
     }

@@ -198,6 +198,48 @@ pub fn step_products(samples: usize) -> Vec<Row> {
     rows
 }
 
+/// The LSTM gate kernel of one step task (10 rows, 16 and 64 units, data in L1) on each ISA
+/// this CPU has, with 1, 2, 4 and 8 vectors at a time through the activations: ns per unit,
+/// and which count the steps use. Empty off x86-64.
+pub fn gates_table() -> String {
+    use crate::backend::cpu::lstm_gates_ns;
+    use crate::backend::scalar::Isa;
+    let groups = [1, 2, 4, 8];
+    let mut s = String::new();
+    for isa in Isa::all() {
+        for n in [16, 64] {
+            for cache in [false, true] {
+                let ns: Vec<Option<f64>> = groups.iter().map(|&g| lstm_gates_ns(isa, g, n, cache, 20_000)).collect();
+                let Some(one) = ns[0] else { continue };
+                let cells: Vec<String> =
+                    ns.iter().map(|t| t.map(|t| format!("{t:.2} ({:.2}x)", one / t)).unwrap_or("-".into())).collect();
+                s += &format!(
+                    "| {:<10} | {:>5} | {:>5} | {:>14} | {:>14} | {:>14} | {:>14} |\n",
+                    isa.name(),
+                    n,
+                    if cache { "yes" } else { "no" },
+                    cells[0],
+                    cells[1],
+                    cells[2],
+                    cells[3]
+                );
+            }
+        }
+    }
+    if s.is_empty() {
+        return s;
+    }
+    #[cfg(target_arch = "x86_64")]
+    let used = crate::backend::cpu::GATE_GROUP;
+    #[cfg(not(target_arch = "x86_64"))]
+    let used = 0;
+    format!(
+        "\nLSTM gates of one step task (10 rows, data in L1), ns per unit (speed-up over one vector at a time); the steps take {used} at a time:\n| {:<10} | {:>5} | {:>5} | {:>14} | {:>14} | {:>14} | {:>14} |\n|{}|{}|{}|{}|{}|{}|{}|\n{s}",
+        "ISA", "units", "cache", "1 at a time", "2", "4", "8",
+        "-".repeat(12), "-".repeat(7), "-".repeat(7), "-".repeat(16), "-".repeat(16), "-".repeat(16), "-".repeat(16)
+    )
+}
+
 /// The table `bench kernels` prints: one line per (shape, backend), ratio against the CPU.
 pub fn table(rows: &[Row]) -> String {
     let mut s =

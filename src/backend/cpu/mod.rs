@@ -980,6 +980,28 @@ impl<'a, T: Scalar> WeightGradient<'a, T> {
     }
 }
 
+/// The LSTM gate kernel of one step task (10 rows of `n` units, data in L1, the BPTT cache
+/// written or not) on `isa` with `group` vectors at a time (1, 2, 4 or 8; the steps use
+/// `GATE_GROUP`): ns per unit (`bench kernels`). None off x86-64 or without `isa`.
+pub fn lstm_gates_ns(
+    isa: crate::backend::scalar::Isa,
+    group: usize,
+    n: usize,
+    with_cache: bool,
+    calls: usize,
+) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    if crate::backend::scalar::Isa::all().any(|i| i == isa) {
+        return Some(simd::lstm_gates_ns(isa, group, n, with_cache, calls));
+    }
+    let _ = (isa, group, n, with_cache, calls);
+    None
+}
+
+/// The vectors at a time `gates_task` runs its activations on.
+#[cfg(target_arch = "x86_64")]
+pub const GATE_GROUP: usize = simd::GATE_GROUP;
+
 /// Threads the `gemm` crate may use for large products (rayon's pool: `RAYON_NUM_THREADS`, else
 /// the core count); products with fewer than 64 rows run on one thread. Recurrent unrolls of big
 /// steps use the same pool.

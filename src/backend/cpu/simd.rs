@@ -401,6 +401,33 @@ mod x86 {
         h: Rows,
         cache: Option<Rows>,
     ) {
+        unsafe { gates_task_in::<GATE_GROUP>(isa, cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
+    }
+
+    /// How many whole vectors `gates` runs through the activations at once (`act`): 4 was the
+    /// fastest of 1, 2, 4 and 8 on a Zen 3 (AVX2); `bench kernels` times each on the machine.
+    pub const GATE_GROUP: usize = 4;
+
+    /// `gates_task` with `G` vectors at a time.
+    ///
+    /// # Safety
+    /// As `gates_task`.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn gates_task_in<const G: usize>(
+        isa: Isa,
+        cell: Cell,
+        rows: usize,
+        n: usize,
+        a: &[f32],
+        a_row: usize,
+        input: &TaskInput<'_>,
+        bias: &[f32],
+        gate: usize,
+        prev: &[f32],
+        c: Option<Rows>,
+        h: Rows,
+        cache: Option<Rows>,
+    ) {
         if rows == 0 || n == 0 {
             return;
         }
@@ -417,7 +444,7 @@ mod x86 {
         }
         #[target_feature(enable = "avx512f")]
         #[allow(clippy::too_many_arguments)]
-        unsafe fn avx512(
+        unsafe fn avx512<const G: usize>(
             cell: Cell,
             rows: usize,
             n: usize,
@@ -431,11 +458,11 @@ mod x86 {
             h: Rows,
             cache: Option<Rows>,
         ) {
-            unsafe { gates::<Avx512>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
+            unsafe { gates::<Avx512, G>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
         }
         #[target_feature(enable = "avx2,fma")]
         #[allow(clippy::too_many_arguments)]
-        unsafe fn avx2(
+        unsafe fn avx2<const G: usize>(
             cell: Cell,
             rows: usize,
             n: usize,
@@ -449,13 +476,13 @@ mod x86 {
             h: Rows,
             cache: Option<Rows>,
         ) {
-            unsafe { gates::<Avx2>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
+            unsafe { gates::<Avx2, G>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
         }
         // SAFETY: the caller vouches for the CPU; the shapes are checked above
         unsafe {
             match isa {
-                Isa::Avx512 => avx512(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache),
-                Isa::Avx2 => avx2(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache),
+                Isa::Avx512 => avx512::<G>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache),
+                Isa::Avx2 => avx2::<G>(cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache),
             }
         }
     }
@@ -463,7 +490,7 @@ mod x86 {
     /// `gates_task`'s body for one ISA (inlined into the entry compiled for it).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn gates<L: Lanes>(
+    unsafe fn gates<L: Lanes, const G: usize>(
         cell: Cell,
         rows: usize,
         n: usize,
@@ -558,20 +585,19 @@ mod x86 {
                     }
                 }};
             }
-            // the whole vectors of every row, GROUP at a time (row-major, a group may span
-            // rows), the rest one by one; then each row's masked tail
-            const GROUP: usize = 4;
+            // the whole vectors of every row, G at a time (row-major, a group may span rows),
+            // the rest one by one; then each row's masked tail
             let whole = n - n % L::N;
             let next = |(r, j): (usize, usize)| if j + L::N < whole { (r, j + L::N) } else { (r + 1, 0) };
             let (mut at, mut left) = ((0, 0), rows * (whole / L::N));
-            while left >= GROUP {
-                let mut group = [at; GROUP];
-                for q in 1..GROUP {
+            while left >= G {
+                let mut group = [at; G];
+                for q in 1..G {
                     group[q] = next(group[q - 1]);
                 }
-                units!(GROUP, group, None);
-                at = next(group[GROUP - 1]);
-                left -= GROUP;
+                units!(G, group, None);
+                at = next(group[G - 1]);
+                left -= G;
             }
             while left > 0 {
                 units!(1, [at], None);
@@ -585,6 +611,64 @@ mod x86 {
                 }
             }
         }
+    }
+
+    /// The LSTM gates of one step task (10 batch rows of `n` units, the BPTT cache written or
+    /// not), its data in L1, on `isa` with `group` vectors at a time (1, 2, 4 or 8): ns per
+    /// unit, the median of 5 rounds of `calls` calls. For `bench kernels`.
+    pub fn lstm_gates_ns(isa: Isa, group: usize, n: usize, with_cache: bool, calls: usize) -> f64 {
+        assert!(Isa::all().any(|i| i == isa), "this CPU lacks {isa:?}");
+        let (rows, h) = (10, n);
+        let gh = 4 * h;
+        let (a, xp, bias) = (vec![0.1f32; rows * gh], vec![0.2f32; rows * gh], vec![0.01f32; gh]);
+        let prev = vec![0.3f32; rows * h];
+        let (mut c, mut hh, mut cache) = (vec![0f32; rows * h], vec![0f32; rows * h], vec![0f32; rows * gh]);
+        let mut times: Vec<f64> = (0..5)
+            .map(|_| {
+                let t = std::time::Instant::now();
+                for _ in 0..calls {
+                    let input = TaskInput::Projected { xp: &xp, row: gh, gate: h };
+                    let (cr, hr) = (
+                        Rows { ptr: c.as_mut_ptr(), len: c.len(), row: h },
+                        Rows { ptr: hh.as_mut_ptr(), len: hh.len(), row: h },
+                    );
+                    let kr = with_cache.then_some(Rows { ptr: cache.as_mut_ptr(), len: cache.len(), row: gh });
+                    // SAFETY: the CPU has `isa` (asserted); the buffers hold every row and unit
+                    macro_rules! run {
+                        ($g:literal) => {
+                            unsafe {
+                                gates_task_in::<$g>(
+                                    isa,
+                                    Cell::Lstm,
+                                    rows,
+                                    n,
+                                    &a,
+                                    4 * n,
+                                    &input,
+                                    &bias,
+                                    h,
+                                    &prev,
+                                    Some(cr),
+                                    hr,
+                                    kr,
+                                )
+                            }
+                        };
+                    }
+                    match group {
+                        1 => run!(1),
+                        2 => run!(2),
+                        4 => run!(4),
+                        8 => run!(8),
+                        _ => panic!("lstm_gates_ns: group {group} is not 1, 2, 4 or 8"),
+                    }
+                }
+                std::hint::black_box((&c, &hh, &cache));
+                t.elapsed().as_secs_f64() / (calls * rows * n) as f64 * 1e9
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        times[2]
     }
 
     /// `dst[k·ds + u] = src[u·ss + k]` for `u < rows`, `k < cols`: a transposed copy, in 16x16
