@@ -231,10 +231,11 @@ mod x86 {
     /// flight. One vector's chain (exp, division, the cell state, tanh) is ~100 cycles of
     /// latency for ~35 of work, and the out-of-order window did not reach the next vector's.
     /// `gates` takes 4 at a time: on a Zen 3 (AVX2) the LSTM gates of a task with its data in
-    /// L1 went from 33 to 20.5 ns per 8 units (2 and 8 at a time: 25-28); inside an update,
-    /// where loads and stores bound them too, their share of the fidelity-size RDPG update fell
-    /// from 8.5 to 7.2 % and of the paper-size RSAC update not at all (session 21). Every lane
-    /// does the same operations as with `K = 1`, so results do not depend on `K` (bit for bit).
+    /// L1 went from 30-33 to 20-22 ns per 8 units (2 and 8 at a time: 22-28; `bench kernels`
+    /// times them all). Inside an update, where loads and stores bound them too, their share
+    /// of the fidelity-size RDPG update fell from 8.5 to 7.2 % and of the paper-size RSAC
+    /// update not at all (session 21). Every lane does the same operations as with `K = 1`, so
+    /// results do not depend on `K` (bit for bit).
     mod act {
         use super::Lanes;
 
