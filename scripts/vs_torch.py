@@ -4,7 +4,9 @@
 Runs N windows one after the other, each the three benchmarks that issue 14's goals are read
 from (`bench rnn`, `bench update`, and the small RSAC/SAC update), with PyTorch timed in the
 same invocations, its samples interleaved with ours (ABBA). Then it prints one markdown table,
-a column per window, of rocp / torch ratios, and the goals checked in every window:
+a column per window, of rocp / torch ratios (the update rows with the share of this machine's
+FMA peak rocp-gpu's update reached, from `bench update`'s "GFLOP/s (peak)" column), and the
+goals checked in every window:
 
 - RSAC update at T=200 at most 0.8x PyTorch's time;
 - LSTM forward unroll at most 1.0x;
@@ -14,7 +16,7 @@ Usage: scripts/vs_torch.py [--windows 3] [--torch PYTHON] [--bin target/release/
        [--out DIR] [--isa native|avx2] [--saved]
 Each window's raw output goes to DIR (default: target/vs-torch/) as w<N>-<bench>.txt (`--saved` prints the table again from them). Needs
 a release build (`cargo build --release`) and a Python with torch (by default the one running
-this script). A window takes about 5 minutes on a 2-core Zen 5 and 10-15 on a 2-core Xeon.
+this script). A window takes about 5 minutes on a 2-core Zen 5 or Zen 3 and 10-15 on a 2-core Xeon.
 
 `--isa avx2` hides AVX-512 from both programs (scripts/hide-avx512.c, built here with `cc`;
 needs CPUID faulting, `cpuid_fault` in /proc/cpuinfo), so that an AVX-512 machine times the
@@ -46,6 +48,16 @@ def table_rows(text):
 
 def ratios(bench, text):
     """{row name: ratio} from one benchmark's output; rows without a measured ratio are left out."""
+    return _rows(bench, text, False)
+
+
+def shares(bench, text):
+    """{row name: "81 %"}: `bench update` rows' share of this machine's FMA peak."""
+    return _rows(bench, text, True)
+
+
+def _rows(bench, text, peak):
+    """`ratios` (peak False) or `shares` (peak True)."""
     out = {}
     rows = table_rows(text)
     if not rows:
@@ -56,7 +68,7 @@ def ratios(bench, text):
         if r == head:
             continue
         if bench == "rnn":
-            if "ratio (f/t)" not in col or r[col["ratio (f/t)"]] == "-":
+            if peak or "ratio (f/t)" not in col or r[col["ratio (f/t)"]] == "-":
                 continue
             f, t = r[col["ratio (f/t)"]].split("/")
             key = f"LSTM M={r[col['M']]}, {r[col['threads']]} thr"
@@ -67,7 +79,12 @@ def ratios(bench, text):
                 continue
             size = " (small)" if bench == "small" else ""
             key = f"{r[col['algo']]}{size} T={r[col['T']]}, {r[col['threads']]} thr"
-            out[key] = float(r[col["rocp / torch"]])
+            if not peak:
+                out[key] = float(r[col["rocp / torch"]])
+            elif "GFLOP/s (peak)" in col:
+                m = re.search(r"\((\d+ %)\)", r[col["GFLOP/s (peak)"]])
+                if m:
+                    out[key] = m.group(1)
     return out
 
 
@@ -128,7 +145,7 @@ def main():
     windows = []
     for w in range(1, a.windows + 1):
         start = time.strftime("%H:%M", time.gmtime())
-        got = {}
+        got, share = {}, {}
         for name, args in BENCHES.items():
             print(f"window {w}/{a.windows}: bench {name}", file=sys.stderr, flush=True)
             p = subprocess.run([a.bin, *args, "--torch", a.torch], env=env, capture_output=True, text=True)
@@ -140,7 +157,8 @@ def main():
             if not r:
                 sys.exit(f"error: bench {name} printed no measured ratio, see {a.out}/w{w}-{name}.txt")
             got.update(r)
-        windows.append((f"{start}-{time.strftime('%H:%M', time.gmtime())}", got))
+            share.update(shares(name, p.stdout))
+        windows.append((f"{start}-{time.strftime('%H:%M', time.gmtime())}", got, share))
     summarize(a, windows, machine(), time.strftime("%Y-%m-%d", time.gmtime()))
 
 
@@ -149,15 +167,17 @@ def saved_windows(a):
     with the machine they name and the day they ended (not this machine's or today's)."""
     windows = []
     for w in range(1, a.windows + 1):
-        got, times = {}, []
+        got, share, times = {}, {}, []
         for name in BENCHES:
             path = os.path.join(a.out, f"w{w}-{name}.txt")
             if not os.path.exists(path):
                 sys.exit(f"error: {path} not found")
             with open(path) as f:
-                got.update(ratios(name, f.read()))
+                text = f.read()
+            got.update(ratios(name, text))
+            share.update(shares(name, text))
             times.append(os.path.getmtime(path))
-        windows.append((f"saved, ended {time.strftime('%H:%M', time.gmtime(max(times)))}", got))
+        windows.append((f"saved, ended {time.strftime('%H:%M', time.gmtime(max(times)))}", got, share))
     with open(os.path.join(a.out, "w1-rnn.txt")) as f:
         m = re.search(r"Machine: ([^;]*)", f.read())
     day = time.strftime("%Y-%m-%d", time.gmtime(max(times)))
@@ -165,15 +185,19 @@ def saved_windows(a):
 
 
 def summarize(a, windows, machine_name, day):
-    """The table of ratios, a column per window, and the goals checked in every window."""
+    """The table of ratios, a column per window (with the update rows' share of the FMA peak),
+    and the goals checked in every window."""
     keys = list(windows[0][1])
     isa = ", AVX-512 hidden from both (scripts/hide-avx512.c)" if a.isa == "avx2" else ""
-    print(f"Machine: {machine_name}{isa}; {day}, windows UTC. rocp / torch:\n")
-    print("| row | " + " | ".join(f"window {i + 1} ({span})" for i, (span, _) in enumerate(windows)) + " |")
+    print(f"Machine: {machine_name}{isa}; {day}, windows UTC. rocp / torch (rocp-gpu's share of the FMA peak):\n")
+    print("| row | " + " | ".join(f"window {i + 1} ({span})" for i, (span, _, _) in enumerate(windows)) + " |")
     print("|---|" + "---|" * len(windows))
     for k in keys:
-        vals = [g.get(k) for _, g in windows]
-        cells = ["-" if v is None else (f"**{v:.2f}**" if v > 1.0 else f"{v:.2f}") for v in vals]
+        cells = []
+        for _, g, share in windows:
+            v = g.get(k)
+            cell = "-" if v is None else (f"**{v:.2f}**" if v > 1.0 else f"{v:.2f}")
+            cells.append(f"{cell} ({share[k]})" if k in share and v is not None else cell)
         print(f"| {k} | " + " | ".join(cells) + " |")
 
     def worst(pred, g):
@@ -187,7 +211,7 @@ def summarize(a, windows, machine_name, day):
     ]
     print()
     for name, pred, limit in goals:
-        per = [worst(pred, g) for _, g in windows]
+        per = [worst(pred, g) for _, g, _ in windows]
         if all(w is None for w in per):
             print(f"- {name}: no such row measured")
             continue
