@@ -2,9 +2,10 @@
 //! episodes of T=200 steps, LSTM 2x256, MLPs 256x256; MLP agents: 100 transitions), medians.
 //! With `--seeds N`, also N seeds batched in one agent against one seed, timed side by side
 //! (on wgpu with the dispatches and submissions per update). `--size small` uses the CI
-//! learning test's networks (LSTM 1x32, MLPs 64x64). CPU rows also give an update's GFLOP
-//! (its products' multiply-adds, counted) and the GFLOP/s that makes, as a share of this
-//! machine's FMA peak measured at the row's threads (`peak`): how much headroom is left.
+//! learning test's networks (LSTM 1x32, MLPs 64x64). Every row also gives an update's GFLOP
+//! (its products' multiply-adds, counted on the CPU backend) and the GFLOP/s that makes; CPU
+//! rows as a share of this machine's FMA peak measured at the row's threads (`peak`): how much
+//! headroom is left.
 
 use anyhow::Result;
 
@@ -48,8 +49,8 @@ pub struct Row {
     pub single_ms: Option<f64>,
     /// wgpu: dispatches, submissions, readbacks and KiB up / down per update.
     pub counts: Option<Counts>,
-    /// CPU backend: GFLOP per update (2 x its products' multiply-adds, counted in one cycle
-    /// after the timed ones).
+    /// GFLOP per update (2 x the CPU backend's products' multiply-adds, counted in one cycle
+    /// after the timed ones; for a GPU row, of the same update on the CPU backend).
     pub gflop: Option<f64>,
     /// CPU backend: the FMA peak at the row's threads (`peak::fma_gflops`), measured right after
     /// its samples (a VM's clock drifts by 10 % from minute to minute).
@@ -212,6 +213,16 @@ fn time_update<B: Backend>(
     Ok((s * 1e3 / cycle as f64, theirs.map(|s| s * 1e3), gflop))
 }
 
+/// GFLOP per update of `algo` (2 x the multiply-adds the CPU backend's products make in one
+/// cycle of updates, counted): the same arithmetic on every backend, so a GPU row's GFLOP/s
+/// divides this.
+fn count_gflop(algo: &str, t: usize, size: Size, seeds: usize) -> Result<f64> {
+    let be = CpuBackend::<f32>::new();
+    let (mut agent, bts, cycle) = setup(&be, algo, t, size, seeds, Layout::Batched)?;
+    let ((), macs) = multiply_adds(|| cycle_updates(&be, &mut agent, &bts, cycle));
+    Ok(2.0 * macs as f64 / 1e9 / cycle as f64)
+}
+
 /// What an update costs on wgpu besides arithmetic (one cycle after a warm-up cycle).
 pub fn count_update(g: &GpuBackend, algo: &str, t: usize, size: Size, seeds: usize) -> Result<Counts> {
     let (mut agent, bts, cycle) = setup(g, algo, t, size, seeds, Layout::Batched)?;
@@ -328,6 +339,7 @@ pub fn run(
             for n in if seeds > 1 { vec![1, seeds] } else { vec![1] } {
                 let ms = time_update(g, &|| g.sync(), &algo, t, size, n, Layout::Batched, samples, None, false)?.0;
                 let counts = count_update(g, &algo, t, size, n)?;
+                let gflop = count_gflop(&algo, t, size, n)?;
                 rows.push(Row {
                     algo: algo.clone(),
                     t,
@@ -338,7 +350,7 @@ pub fn run(
                     ms,
                     single_ms: single,
                     counts: Some(counts),
-                    gflop: None,
+                    gflop: Some(gflop),
                     peak: None,
                 });
                 single = Some(ms);
@@ -442,10 +454,17 @@ pub fn table(rep: &Report, size: Size) -> String {
     }
     s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here.\n";
     let peaks: Vec<f64> = rows.iter().filter_map(|r| r.peak.map(|p| p / r.threads.unwrap_or(1) as f64)).collect();
-    if let (Some(lo), Some(hi)) = (peaks.iter().copied().reduce(f64::min), peaks.iter().copied().reduce(f64::max)) {
-        s += &format!(
-            "GFLOP: 2 x the multiply-adds of an update's products (CPU backend, counted); peak: FMA loops on the row's threads\nat once, measured right after its samples ({lo:.0}-{hi:.0} GFLOP/s per thread).\n"
-        );
+    if rows.iter().any(|r| r.gflop.is_some()) {
+        s += "GFLOP: 2 x the multiply-adds of an update's products, counted on the CPU backend (the same arithmetic on every backend)";
+        match (peaks.iter().copied().reduce(f64::min), peaks.iter().copied().reduce(f64::max)) {
+            (Some(lo), Some(hi)) => {
+                let range = if hi - lo < 0.5 { format!("{hi:.0}") } else { format!("{lo:.0}-{hi:.0}") };
+                s += &format!(
+                    ";\npeak: FMA loops on a CPU row's threads at once, measured right after its samples ({range} GFLOP/s per thread).\n"
+                )
+            }
+            _ => s += ".\n",
+        }
     }
     match &rep.torch {
         Some(d) => s += &format!("{d}, its samples interleaved with rocp-gpu's (ABBA); rocp / torch below 1: rocp-gpu is faster.\n"),
