@@ -8,6 +8,7 @@ use crate::policy::{random_policy, run_episode, scripted_policy, EpisodeRecord};
 use crate::reacher::{fingertip, LINK1};
 use crate::watermaze::{PLATFORM_RADIUS, WORLD_RADIUS};
 use crate::{make, pendulum::angle_normalize, spec_of, EnvError};
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::error::Error;
@@ -204,6 +205,38 @@ fn wrapped_runs(xs: &[f64], ys: &[f64]) -> Vec<Vec<(f64, f64)>> {
     runs
 }
 
+/// A chart in this module's style: `caption` on top, f64 axes over `x` and `y` with their
+/// descriptions and `tick` labels, grid lines of grey `grid`; `margin` and the y labels' width
+/// as the panel needs.
+fn styled_chart<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+    caption: impl AsRef<str>,
+    (margin, y_labels, grid): (u32, u32, u8),
+    (x, x_desc): (std::ops::Range<f64>, &str),
+    (y, y_desc): (std::ops::Range<f64>, &str),
+) -> Result<ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>, Box<dyn Error>>
+where
+    DB::ErrorType: 'static,
+{
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, (FONT, 17))
+        .margin(margin)
+        .x_label_area_size(38)
+        .y_label_area_size(y_labels)
+        .build_cartesian_2d(x, y)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 13))
+        .axis_desc_style((FONT, 14))
+        .light_line_style(RGBColor(grid, grid, grid))
+        .x_label_formatter(&tick)
+        .y_label_formatter(&tick)
+        .draw()?;
+    Ok(chart)
+}
+
 /// A time-series panel: several series over a shared x, plus dashed horizontal guides.
 #[allow(clippy::too_many_arguments)]
 fn panel<DB: DrawingBackend>(
@@ -224,22 +257,7 @@ where
     let (y0, y1) = y_range.unwrap_or_else(|| {
         range_of(series.iter().flat_map(|s| s.ys.iter().cloned()).chain(guides.iter().map(|g| g.0)), 0.08, 0.02)
     });
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, (FONT, 17))
-        .margin(8)
-        .x_label_area_size(38)
-        .y_label_area_size(62)
-        .build_cartesian_2d(x0..x1, y0..y1)?;
-    chart
-        .configure_mesh()
-        .x_desc(x_desc)
-        .y_desc(y_desc)
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .light_line_style(RGBColor(235, 235, 235))
-        .x_label_formatter(&tick)
-        .y_label_formatter(&tick)
-        .draw()?;
+    let mut chart = styled_chart(area, caption, (8, 62, 235), (x0..x1, x_desc), (y0..y1, y_desc))?;
     for &(g, c) in guides {
         chart.draw_series(DashedLineSeries::new(vec![(x0, g), (x1, g)], 6, 4, c.stroke_width(1)))?;
     }
@@ -406,22 +424,8 @@ where
 {
     let (left, right) = square_left(area);
     let goal = (rec.states[0][4], rec.states[0][5]);
-    let mut chart = ChartBuilder::on(&left)
-        .caption("arm seen from above (darker = later)", (FONT, 17))
-        .margin(12)
-        .x_label_area_size(38)
-        .y_label_area_size(50)
-        .build_cartesian_2d(-0.25..0.25, -0.25..0.25)?;
-    chart
-        .configure_mesh()
-        .x_desc("x (m)")
-        .y_desc("y (m)")
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .light_line_style(RGBColor(238, 238, 238))
-        .x_label_formatter(&tick)
-        .y_label_formatter(&tick)
-        .draw()?;
+    let caption = "arm seen from above (darker = later)";
+    let mut chart = styled_chart(&left, caption, (12, 50, 238), (-0.25..0.25, "x (m)"), (-0.25..0.25, "y (m)"))?;
     // Reach and goal disc.
     chart.draw_series(std::iter::once(PathElement::new(
         circle_points((0.0, 0.0), 0.21, 120),
@@ -512,22 +516,8 @@ where
 {
     let (left, right) = square_left(area);
     let c = (rec.states[0][4], rec.states[0][5]);
-    let mut chart = ChartBuilder::on(&left)
-        .caption("arena, hidden platform and path (darker = later)", (FONT, 17))
-        .margin(12)
-        .x_label_area_size(38)
-        .y_label_area_size(50)
-        .build_cartesian_2d(-1.05..1.05, -1.05..1.05)?;
-    chart
-        .configure_mesh()
-        .x_desc("x")
-        .y_desc("y")
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .light_line_style(RGBColor(240, 240, 240))
-        .x_label_formatter(&tick)
-        .y_label_formatter(&tick)
-        .draw()?;
+    let caption = "arena, hidden platform and path (darker = later)";
+    let mut chart = styled_chart(&left, caption, (12, 50, 240), (-1.05..1.05, "x"), (-1.05..1.05, "y"))?;
     chart.draw_series(std::iter::once(Polygon::new(
         circle_points((0.0, 0.0), WORLD_RADIUS, 200),
         RGBColor(225, 240, 255).filled(),
@@ -621,28 +611,11 @@ where
     let (top, bottom) = area.split_vertically(area.dim_in_pixel().1 * 11 / 20);
     let s0 = &rec.states[0];
     let sl = rec.states.last().expect("at least the reset state");
-    let mut chart = ChartBuilder::on(&top)
-        .caption(
-            format!(
-                "side view, case {}: finger at the end of each move (darker = later), bumps at start (grey) and end",
-                s0[6]
-            ),
-            (FONT, 17),
-        )
-        .margin(10)
-        .x_label_area_size(38)
-        .y_label_area_size(55)
-        .build_cartesian_2d(-0.42..0.42, -0.01..0.19)?;
-    chart
-        .configure_mesh()
-        .x_desc("y (m)")
-        .y_desc("z (m)")
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .light_line_style(RGBColor(240, 240, 240))
-        .x_label_formatter(&tick)
-        .y_label_formatter(&tick)
-        .draw()?;
+    let caption = format!(
+        "side view, case {}: finger at the end of each move (darker = later), bumps at start (grey) and end",
+        s0[6]
+    );
+    let mut chart = styled_chart(&top, caption, (10, 55, 240), (-0.42..0.42, "y (m)"), (-0.01..0.19, "z (m)"))?;
     chart.draw_series(std::iter::once(Rectangle::new(
         [(-0.42, -0.01), (0.42, 0.0)],
         RGBColor(200, 190, 170).filled(),
