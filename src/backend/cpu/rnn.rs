@@ -473,7 +473,7 @@ fn forward_task_body<T: Scalar, const FMA: bool>(
                 Cell::Gru => (ctx.hs.get(state(md, t) + j0, prev_len), None),
                 Cell::Vrnn => (&[][..], None),
             };
-            simd::gates_task(
+            simd::gates_task::<{ simd::GATE_GROUP }>(
                 isa,
                 s.cell,
                 b,
@@ -1044,7 +1044,7 @@ mod tests {
                     let is_lstm = matches!(cell, Cell::Lstm);
                     // SAFETY: the CPU has `isa`; the views cover these buffers alone
                     unsafe {
-                        simd::gates_task(
+                        simd::gates_task::<{ simd::GATE_GROUP }>(
                             isa,
                             cell,
                             rows,

@@ -372,6 +372,10 @@ mod x86 {
         }
     }
 
+    /// How many whole vectors `gates` runs through the activations at once (`act`): 4 was the
+    /// fastest of 1, 2, 4 and 8 on a Zen 3 (AVX2); `bench kernels` times each on the machine.
+    pub const GATE_GROUP: usize = 4;
+
     /// A task's gates, all its batch rows in one call (`rnn::forward_task`), with the kernel
     /// of `isa` (which the CPU must have): row r's products `a[r·a_row + k·n + j]` (gate k,
     /// unit j), input projections (`input`), biases `bias[k·gate + j]`, and `prev[r·h.row + j]`
@@ -381,40 +385,13 @@ mod x86 {
     /// The arithmetic of `rnn::project_row` and `rnn::{lstm,gru,vrnn}_units` in their order,
     /// with `act`'s `sigmoid` and `tanh`. One call per task, not per row: the ~20 constants
     /// are set up once, the slices checked once, and a folded input's projection is never
-    /// stored.
+    /// stored. The activations take `G` whole vectors at a time (the steps: `GATE_GROUP`).
     ///
     /// # Safety
     /// The CPU has `isa`. `c`, `h` and `cache` are valid for writes of this task's units
     /// (see `Rows`) and nobody else touches those while this runs; their lengths are checked.
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn gates_task(
-        isa: Isa,
-        cell: Cell,
-        rows: usize,
-        n: usize,
-        a: &[f32],
-        a_row: usize,
-        input: &TaskInput<'_>,
-        bias: &[f32],
-        gate: usize,
-        prev: &[f32],
-        c: Option<Rows>,
-        h: Rows,
-        cache: Option<Rows>,
-    ) {
-        unsafe { gates_task_in::<GATE_GROUP>(isa, cell, rows, n, a, a_row, input, bias, gate, prev, c, h, cache) }
-    }
-
-    /// How many whole vectors `gates` runs through the activations at once (`act`): 4 was the
-    /// fastest of 1, 2, 4 and 8 on a Zen 3 (AVX2); `bench kernels` times each on the machine.
-    pub const GATE_GROUP: usize = 4;
-
-    /// `gates_task` with `G` vectors at a time.
-    ///
-    /// # Safety
-    /// As `gates_task`.
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn gates_task_in<const G: usize>(
+    pub unsafe fn gates_task<const G: usize>(
         isa: Isa,
         cell: Cell,
         rows: usize,
@@ -638,7 +615,7 @@ mod x86 {
                     macro_rules! run {
                         ($g:literal) => {
                             unsafe {
-                                gates_task_in::<$g>(
+                                gates_task::<$g>(
                                     isa,
                                     Cell::Lstm,
                                     rows,
