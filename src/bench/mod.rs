@@ -10,6 +10,34 @@ pub mod update;
 
 use std::time::Instant;
 
+/// A markdown table of `rows` under `head`, each column as wide as its widest cell, the columns
+/// in `left` left-aligned and the others right-aligned. A column whose every cell is "-" is
+/// left out.
+pub fn markdown_table(head: &[&str], rows: &[Vec<String>], left: &[usize]) -> String {
+    let keep: Vec<usize> = (0..head.len()).filter(|&k| rows.iter().any(|r| r[k] != "-")).collect();
+    let width = |k: usize| rows.iter().map(|r| r[k].chars().count()).chain([head[k].chars().count()]).max().unwrap();
+    let line = |cells: Vec<&str>| {
+        let parts: Vec<String> = keep
+            .iter()
+            .zip(cells)
+            .map(|(&k, c)| {
+                if left.contains(&k) {
+                    format!(" {c:<w$} ", w = width(k))
+                } else {
+                    format!(" {c:>w$} ", w = width(k))
+                }
+            })
+            .collect();
+        format!("|{}|\n", parts.join("|"))
+    };
+    let mut s = line(keep.iter().map(|&k| head[k]).collect());
+    s += &format!("|{}|\n", keep.iter().map(|&k| "-".repeat(width(k) + 2)).collect::<Vec<_>>().join("|"));
+    for r in rows {
+        s += &line(keep.iter().map(|&k| r[k].as_str()).collect());
+    }
+    s
+}
+
 /// Median of `samples` timings (seconds per call) of `f`, each sample calling it enough times
 /// to last about `target_s`. `sync` waits for queued work (GPU) and is part of the timing.
 pub fn median_time(f: impl FnMut(), sync: impl FnMut(), samples: usize, target_s: f64) -> f64 {

@@ -374,8 +374,7 @@ pub fn table(rep: &Report, size: Size) -> String {
     );
     let measured = rep.torch.is_some();
     let tcol = if measured { "PyTorch ms" } else { "PyTorch ms, recorded elsewhere" };
-    s += &format!(
-        "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10} | {:>8} | {:>6} | {:>16} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
+    let head = [
         "algo",
         "T",
         "backend",
@@ -392,27 +391,8 @@ pub fn table(rep: &Report, size: Size) -> String {
         "KiB up / down",
         tcol,
         "rocp / torch",
-        w = tcol.len()
-    );
-    s += &format!(
-        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
-        "-".repeat(12),
-        "-".repeat(6),
-        "-".repeat(28),
-        "-".repeat(9),
-        "-".repeat(7),
-        "-".repeat(12),
-        "-".repeat(10),
-        "-".repeat(8),
-        "-".repeat(18),
-        "-".repeat(20),
-        "-".repeat(12),
-        "-".repeat(9),
-        "-".repeat(11),
-        "-".repeat(17),
-        "-".repeat(tcol.len() + 2),
-        "-".repeat(14)
-    );
+    ];
+    let mut cells: Vec<Vec<String>> = Vec::new();
     for r in rows {
         let t = if r.algo.starts_with('r') { r.t.to_string() } else { "1".into() };
         let opt = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$}")).unwrap_or("-".into());
@@ -431,15 +411,14 @@ pub fn table(rep: &Report, size: Size) -> String {
                 None => format!("{per_s:.1}"),
             }
         });
-        s += &format!(
-            "| {:<10} | {:>4} | {:<26} | {:>7} | {:>5} | {:>10.1} | {:>8.1} | {:>6} | {:>16} | {:>18} | {:>10} | {:>7} | {:>9} | {:>15} | {:>w$} | {:>12} |\n",
-            r.algo,
+        cells.push(vec![
+            r.algo.clone(),
             t,
-            r.backend,
+            r.backend.clone(),
             r.threads.map(|t| t.to_string()).unwrap_or("-".into()),
-            r.seeds,
-            r.ms,
-            r.ms / r.seeds as f64,
+            r.seeds.to_string(),
+            format!("{:.1}", r.ms),
+            format!("{:.1}", r.ms / r.seeds as f64),
             r.gflop.map(|g| if g < 1.0 { format!("{g:.3}") } else { format!("{g:.1}") }).unwrap_or("-".into()),
             rate.unwrap_or("-".into()),
             r.single_ms.map(|one| format!("{:.2}x", r.ms / (one * r.seeds as f64))).unwrap_or("-".into()),
@@ -449,10 +428,19 @@ pub fn table(rep: &Report, size: Size) -> String {
             r.counts.map(|c| format!("{:.1} / {:.1}", c.kib_up, c.kib_down)).unwrap_or("-".into()),
             pt,
             ratio,
-            w = tcol.len()
-        );
+        ]);
     }
-    s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here.\n";
+    // the algorithm and backend names left-aligned, the rest right; columns with nothing in
+    // any row (wgpu's counts on a CPU-only run, one seed's batching ratio) left out
+    s += &super::markdown_table(&head, &cells, &[0, 2]);
+    let shown = |name: &str| {
+        let k = head.iter().position(|h| *h == name).unwrap();
+        cells.iter().any(|c| c[k] != "-")
+    };
+    if shown("vs seeds one by one") {
+        s += "\"vs seeds one by one\": batched time / (seeds x one seed's time), both measured here.\n";
+    }
+
     let peaks: Vec<f64> = rows.iter().filter_map(|r| r.peak.map(|p| p / r.threads.unwrap_or(1) as f64)).collect();
     if rows.iter().any(|r| r.gflop.is_some()) {
         s += "GFLOP: 2 x the multiply-adds of an update's products, counted on the CPU backend (the same arithmetic on every backend)";
