@@ -177,31 +177,8 @@ pub fn table(rep: &Report) -> String {
         None => s += "PyTorch not available here (--torch PYTHON): its column shows figures recorded on another machine\n(2-core Xeon 2.6 GHz, 2 MB L2 per core, issue 5), not measured here, so no ratio is computed\n",
     }
     let tcol = if rep.torch.is_some() { "PyTorch ms (f/t)" } else { "PyTorch ms, recorded elsewhere (f/t)" };
-    s += &format!(
-        "| {:<34} | {:<5} | {:>2} | {:>7} | {:>10} | {:>11} | {:>w$} | {:>13} | {:>10} |\n",
-        "backend",
-        "cell",
-        "M",
-        "threads",
-        "forward ms",
-        "fwd+BPTT ms",
-        tcol,
-        "ratio (f/t)",
-        "dispatches",
-        w = tcol.len().max(16)
-    );
-    s += &format!(
-        "|{}|{}|{}|{}|{}|{}|{}|{}|{}|\n",
-        "-".repeat(36),
-        "-".repeat(7),
-        "-".repeat(4),
-        "-".repeat(9),
-        "-".repeat(12),
-        "-".repeat(13),
-        "-".repeat(tcol.len().max(16) + 2),
-        "-".repeat(15),
-        "-".repeat(12)
-    );
+    let head = ["backend", "cell", "M", "threads", "forward ms", "fwd+BPTT ms", tcol, "ratio (f/t)", "dispatches"];
+    let mut cells = Vec::new();
     for r in rows {
         let lstm1 = r.cell == Cell::Lstm && r.modules == 1 && r.threads.is_some();
         let (pt, ratio) = match (r.torch_ms, lstm1) {
@@ -214,19 +191,19 @@ pub fn table(rep: &Report) -> String {
             ),
             _ => ("-".into(), "-".into()),
         };
-        s += &format!(
-            "| {:<34} | {:<5} | {:>2} | {:>7} | {:>10.2} | {:>11.2} | {:>w$} | {:>13} | {:>10} |\n",
-            r.backend,
+        cells.push(vec![
+            r.backend.clone(),
             format!("{:?}", r.cell),
-            r.modules,
+            r.modules.to_string(),
             r.threads.map(|t| t.to_string()).unwrap_or("-".into()),
-            r.forward_ms,
-            r.train_ms,
+            format!("{:.2}", r.forward_ms),
+            format!("{:.2}", r.train_ms),
             pt,
             ratio,
             r.dispatches.map(|d| d.to_string()).unwrap_or("-".into()),
-            w = tcol.len().max(16)
-        );
+        ]);
     }
+    // columns with nothing in any row (dispatches on a CPU-only run) left out
+    s += &super::markdown_table(&head, &cells, &[0, 1]);
     s
 }
