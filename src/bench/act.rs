@@ -84,16 +84,18 @@ pub fn table(rows: &[Row]) -> String {
     let mut s = String::from(
         "One exploring action (state carried) and one refresh of the acting copy; medians. Actor: RSAC LSTM 2x256 + MLP 256x256, SAC MLP 256x256\n",
     );
-    s += &format!(
-        "| {:<5} | {:<44} | {:<44} | {:>9} | {:>10} |\n",
-        "algo", "training on", "acting on", "ms/action", "refresh ms"
-    );
-    s += &format!("|{}|{}|{}|{}|{}|\n", "-".repeat(7), "-".repeat(46), "-".repeat(46), "-".repeat(11), "-".repeat(12));
-    for r in rows {
-        s += &format!(
-            "| {:<5} | {:<44} | {:<44} | {:>9.3} | {:>10.3} |\n",
-            r.algo, r.train, r.acting, r.act_ms, r.refresh_ms
-        );
-    }
+    let cells: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.algo.to_string(),
+                r.train.clone(),
+                r.acting.clone(),
+                format!("{:.3}", r.act_ms),
+                format!("{:.3}", r.refresh_ms),
+            ]
+        })
+        .collect();
+    s += &super::markdown_table(&["algo", "training on", "acting on", "ms/action", "refresh ms"], &cells, &[0, 1, 2]);
     s
 }

@@ -199,62 +199,65 @@ pub fn step_products(samples: usize) -> Vec<Row> {
 }
 
 /// The LSTM gate kernel of one step task (10 rows, 16 and 64 units, data in L1) on each ISA
-/// this CPU has, with 1, 2, 4 and 8 vectors at a time through the activations: ns per unit,
-/// and which count the steps use. Empty off x86-64.
+/// this CPU has, with 1, 2, 4 and 8 vectors at a time through the activations: ns per unit
+/// (medians of 7 interleaved rounds), and which count the steps use. Empty off x86-64.
 pub fn gates_table() -> String {
     use crate::backend::cpu::lstm_gates_ns;
     use crate::backend::scalar::Isa;
     let groups = [1, 2, 4, 8];
-    let mut s = String::new();
+    let mut cells = Vec::new();
     for isa in Isa::all() {
         for n in [16, 64] {
             for cache in [false, true] {
-                let ns: Vec<Option<f64>> = groups.iter().map(|&g| lstm_gates_ns(isa, g, n, cache, 20_000)).collect();
+                // 7 rounds, each timing every group in turn (a slow moment of the machine
+                // then lands in one round of each, not in all of one's), medians
+                let mut rounds: Vec<Vec<f64>> = vec![Vec::new(); groups.len()];
+                for _ in 0..7 {
+                    for (k, &g) in groups.iter().enumerate() {
+                        rounds[k].extend(lstm_gates_ns(isa, g, n, cache, 30_000));
+                    }
+                }
+                let ns: Vec<Option<f64>> = rounds
+                    .iter_mut()
+                    .map(|t| {
+                        t.sort_by(f64::total_cmp);
+                        t.get(t.len() / 2).copied()
+                    })
+                    .collect();
                 let Some(one) = ns[0] else { continue };
-                let cells: Vec<String> =
-                    ns.iter().map(|t| t.map(|t| format!("{t:.2} ({:.2}x)", one / t)).unwrap_or("-".into())).collect();
-                s += &format!(
-                    "| {:<10} | {:>5} | {:>5} | {:>14} | {:>14} | {:>14} | {:>14} |\n",
-                    isa.name(),
-                    n,
-                    if cache { "yes" } else { "no" },
-                    cells[0],
-                    cells[1],
-                    cells[2],
-                    cells[3]
-                );
+                let mut row = vec![isa.name().to_string(), n.to_string(), if cache { "yes" } else { "no" }.to_string()];
+                row.extend(ns.iter().map(|t| t.map(|t| format!("{t:.2} ({:.2}x)", one / t)).unwrap_or("-".into())));
+                cells.push(row);
             }
         }
     }
-    if s.is_empty() {
-        return s;
+    if cells.is_empty() {
+        return String::new();
     }
     #[cfg(target_arch = "x86_64")]
     let used = crate::backend::cpu::GATE_GROUP;
     #[cfg(not(target_arch = "x86_64"))]
     let used = 0;
     format!(
-        "\nLSTM gates of one step task (10 rows, data in L1), ns per unit (speed-up over one vector at a time); the steps take {used} at a time:\n| {:<10} | {:>5} | {:>5} | {:>14} | {:>14} | {:>14} | {:>14} |\n|{}|{}|{}|{}|{}|{}|{}|\n{s}",
-        "ISA", "units", "cache", "1 at a time", "2", "4", "8",
-        "-".repeat(12), "-".repeat(7), "-".repeat(7), "-".repeat(16), "-".repeat(16), "-".repeat(16), "-".repeat(16)
+        "\nLSTM gates of one step task (10 rows, data in L1), ns per unit (speed-up over one vector at a time); the steps take {used} at a time:\n{}",
+        super::markdown_table(&["ISA", "units", "cache", "1 at a time", "2", "4", "8"], &cells, &[0])
     )
 }
 
 /// The table `bench kernels` prints: one line per (shape, backend), ratio against the CPU.
 pub fn table(rows: &[Row]) -> String {
-    let mut s =
-        format!("| {:<40} | {:<58} | {:>10} | {:>8} | {:>9} |\n", "shape", "backend", "median ms", "GFLOP/s", "vs cpu");
-    s += &format!("|{}|{}|{}|{}|{}|\n", "-".repeat(42), "-".repeat(60), "-".repeat(12), "-".repeat(10), "-".repeat(11));
-    for r in rows {
-        let base = rows.iter().find(|b| b.shape == r.shape).map(|b| b.ms).unwrap_or(r.ms);
-        s += &format!(
-            "| {:<40} | {:<58} | {:>10.3} | {:>8.1} | {:>8.2}x |\n",
-            r.shape,
-            r.backend,
-            r.ms,
-            r.gflops,
-            base / r.ms
-        );
-    }
-    s
+    let cells: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            let base = rows.iter().find(|b| b.shape == r.shape).map(|b| b.ms).unwrap_or(r.ms);
+            vec![
+                r.shape.clone(),
+                r.backend.clone(),
+                format!("{:.3}", r.ms),
+                format!("{:.1}", r.gflops),
+                format!("{:.2}x", base / r.ms),
+            ]
+        })
+        .collect();
+    super::markdown_table(&["shape", "backend", "median ms", "GFLOP/s", "vs cpu"], &cells, &[0, 1])
 }

@@ -982,7 +982,8 @@ impl<'a, T: Scalar> WeightGradient<'a, T> {
 
 /// The LSTM gate kernel of one step task (10 rows of `n` units, data in L1, the BPTT cache
 /// written or not) on `isa` with `group` vectors at a time (1, 2, 4 or 8; the steps use
-/// `GATE_GROUP`): ns per unit (`bench kernels`). None off x86-64 or without `isa`.
+/// `GATE_GROUP`): ns per unit over `calls` calls (`bench kernels`). None off x86-64 or without
+/// `isa`.
 pub fn lstm_gates_ns(
     isa: crate::backend::scalar::Isa,
     group: usize,

@@ -593,7 +593,7 @@ mod x86 {
 
     /// The LSTM gates of one step task (10 batch rows of `n` units, the BPTT cache written or
     /// not), its data in L1, on `isa` with `group` vectors at a time (1, 2, 4 or 8): ns per
-    /// unit, the median of 5 rounds of `calls` calls. For `bench kernels`.
+    /// unit over `calls` calls. For `bench kernels`.
     pub fn lstm_gates_ns(isa: Isa, group: usize, n: usize, with_cache: bool, calls: usize) -> f64 {
         assert!(Isa::all().any(|i| i == isa), "this CPU lacks {isa:?}");
         let (rows, h) = (10, n);
@@ -601,8 +601,8 @@ mod x86 {
         let (a, xp, bias) = (vec![0.1f32; rows * gh], vec![0.2f32; rows * gh], vec![0.01f32; gh]);
         let prev = vec![0.3f32; rows * h];
         let (mut c, mut hh, mut cache) = (vec![0f32; rows * h], vec![0f32; rows * h], vec![0f32; rows * gh]);
-        let mut times: Vec<f64> = (0..5)
-            .map(|_| {
+        {
+            {
                 let t = std::time::Instant::now();
                 for _ in 0..calls {
                     let input = TaskInput::Projected { xp: &xp, row: gh, gate: h };
@@ -643,10 +643,8 @@ mod x86 {
                 }
                 std::hint::black_box((&c, &hh, &cache));
                 t.elapsed().as_secs_f64() / (calls * rows * n) as f64 * 1e9
-            })
-            .collect();
-        times.sort_by(f64::total_cmp);
-        times[2]
+            }
+        }
     }
 
     /// `dst[k·ds + u] = src[u·ss + k]` for `u < rows`, `k < cols`: a transposed copy, in 16x16
