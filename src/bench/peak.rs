@@ -22,6 +22,16 @@ pub fn fma_gflops(threads: usize) -> Option<f64> {
     Some(best)
 }
 
+/// Runs `f` between two measurements of the peak at `threads` (`fma_gflops`) and returns the
+/// higher: a slow moment of a shared machine can only lower a measurement, and the VM's clock
+/// drifts, so the peak is taken next to the work it is compared with.
+pub fn around<R>(threads: usize, f: impl FnOnce() -> R) -> (R, Option<f64>) {
+    let before = fma_gflops(threads);
+    let r = f();
+    let after = fma_gflops(threads);
+    (r, before.zip(after).map(|(a, b)| a.max(b)))
+}
+
 /// One thread's GFLOP/s over `iters` rounds of 12 FMAs.
 fn chains(isa: Isa, iters: usize) -> f64 {
     let t = std::time::Instant::now();

@@ -1,5 +1,6 @@
 //! `rocp-gpu bench rnn`: one summarizer unroll at the paper's size (B=10 episodes, T=201
-//! observations, 2 layers x 256), forward only and forward + BPTT, M = 1, 2 (twin critics) and 5 modules.
+//! observations, 2 layers x 256), forward only and forward + BPTT, M = 1, 2 (twin critics) and 5 modules,
+//! with the GFLOP/s of both (CPU rows: as shares of the machine's FMA peak).
 
 use anyhow::Result;
 
@@ -23,6 +24,12 @@ pub struct Row {
     /// PyTorch's forward and forward + backward ms at the same thread count, measured in this
     /// run (LSTM M=1 rows).
     pub torch_ms: Option<(f64, f64)>,
+    /// GFLOP of the forward and of the forward + BPTT (2 x their multiply-adds, counted on the
+    /// CPU backend: the same arithmetic on every backend).
+    pub gflop: (f64, f64),
+    /// CPU rows: the FMA peak at the row's threads, measured before and after its samples
+    /// (`peak::around`).
+    pub peak: Option<f64>,
 }
 
 pub const B: usize = 10;
@@ -84,6 +91,24 @@ fn time_rnn<B2: Backend>(
     Ok((fwd, train, dispatches, torch_fwd.zip(torch_train).map(|(f, t)| (f * 1e3, t * 1e3))))
 }
 
+/// (forward, forward + BPTT) GFLOP of one unroll: 2 x the multiply-adds the CPU backend makes.
+fn count_gflop(cell: Cell, modules: usize) -> (f64, f64) {
+    use crate::backend::cpu::count::multiply_adds;
+    let be = CpuBackend::<f32>::new();
+    let mut pb = ParamsBuilder::new();
+    let rnn = Rnn::declare(&mut pb, "", cell, 2, IN, H, modules, &mut HostRng::new(1));
+    let ps = pb.build(&be);
+    let x = be.zeros(&[1, T, B, IN]);
+    let w = rnn.work(&be, T, B);
+    let g = be.zeros(&[modules, T, B, H]);
+    let (_, fwd) = multiply_adds(|| rnn.forward(&be, &ps, &x, T, B, &w, false, None));
+    let ((), train) = multiply_adds(|| {
+        let _ = rnn.forward(&be, &ps, &x, T, B, &w, true, None);
+        rnn.backward(&be, &ps, &x, T, B, &w, None, &g, None);
+    });
+    (2.0 * fwd as f64 / 1e9, 2.0 * train as f64 / 1e9)
+}
+
 pub struct Report {
     pub rows: Vec<Row>,
     /// `Torch::describe` when PyTorch was timed alongside.
@@ -115,11 +140,14 @@ pub fn run(
         .collect();
     for &cell in cells {
         for &modules in modules_list {
+            let gflop = count_gflop(cell, modules);
             for &th in threads {
                 // PyTorch's LSTM beside the one-module LSTM rows
                 let tc = if cell == Cell::Lstm && modules == 1 { torch.as_mut() } else { None };
-                let (f, t, _, torch_ms) =
-                    super::torch::with_threads(th, || time_rnn(&cpu, &|| {}, &|| 0, cell, modules, samples, tc))??;
+                let (timed, peak) = super::peak::around(th, || {
+                    super::torch::with_threads(th, || time_rnn(&cpu, &|| {}, &|| 0, cell, modules, samples, tc))
+                });
+                let (f, t, _, torch_ms) = timed??;
                 rows.push(Row {
                     backend: format!("cpu ({})", <f32 as Scalar>::NAME),
                     cell,
@@ -129,6 +157,8 @@ pub fn run(
                     train_ms: t * 1e3,
                     dispatches: None,
                     torch_ms,
+                    gflop,
+                    peak,
                 });
             }
             for g in &gpus {
@@ -142,6 +172,8 @@ pub fn run(
                     train_ms: t * 1e3,
                     dispatches: Some(d),
                     torch_ms: None,
+                    gflop,
+                    peak: None,
                 });
             }
         }
@@ -177,7 +209,19 @@ pub fn table(rep: &Report) -> String {
         None => s += "PyTorch not available here (--torch PYTHON): its column shows figures recorded on another machine\n(2-core Xeon 2.6 GHz, 2 MB L2 per core, issue 5), not measured here, so no ratio is computed\n",
     }
     let tcol = if rep.torch.is_some() { "PyTorch ms (f/t)" } else { "PyTorch ms, recorded elsewhere (f/t)" };
-    let head = ["backend", "cell", "M", "threads", "forward ms", "fwd+BPTT ms", tcol, "ratio (f/t)", "dispatches"];
+    let head = [
+        "backend",
+        "cell",
+        "M",
+        "threads",
+        "forward ms",
+        "fwd+BPTT ms",
+        "GFLOP (f/t)",
+        "GFLOP/s (f/t, peak)",
+        tcol,
+        "ratio (f/t)",
+        "dispatches",
+    ];
     let mut cells = Vec::new();
     for r in rows {
         let lstm1 = r.cell == Cell::Lstm && r.modules == 1 && r.threads.is_some();
@@ -191,6 +235,12 @@ pub fn table(rep: &Report) -> String {
             ),
             _ => ("-".into(), "-".into()),
         };
+        // achieved GFLOP/s of both, and their shares of the FMA peak at the row's threads
+        let (rf, rt) = (r.gflop.0 / (r.forward_ms / 1e3), r.gflop.1 / (r.train_ms / 1e3));
+        let rate = match r.peak {
+            Some(p) => format!("{rf:.1} / {rt:.1} ({:.0} / {:.0} %)", 100.0 * rf / p, 100.0 * rt / p),
+            None => format!("{rf:.1} / {rt:.1}"),
+        };
         cells.push(vec![
             r.backend.clone(),
             format!("{:?}", r.cell),
@@ -198,6 +248,8 @@ pub fn table(rep: &Report) -> String {
             r.threads.map(|t| t.to_string()).unwrap_or("-".into()),
             format!("{:.2}", r.forward_ms),
             format!("{:.2}", r.train_ms),
+            format!("{:.2} / {:.2}", r.gflop.0, r.gflop.1),
+            rate,
             pt,
             ratio,
             r.dispatches.map(|d| d.to_string()).unwrap_or("-".into()),
@@ -205,5 +257,6 @@ pub fn table(rep: &Report) -> String {
     }
     // columns with nothing in any row (dispatches on a CPU-only run) left out
     s += &super::markdown_table(&head, &cells, &[0, 1]);
+    s += "GFLOP: 2 x the multiply-adds of the unroll's products, counted on the CPU backend (the same arithmetic on every backend);\npeak: FMA loops on a CPU row's threads at once, the higher of two measurements, before and after its samples.\n";
     s
 }

@@ -52,8 +52,8 @@ pub struct Row {
     /// GFLOP per update (2 x the CPU backend's products' multiply-adds, counted in one cycle
     /// after the timed ones; for a GPU row, of the same update on the CPU backend).
     pub gflop: Option<f64>,
-    /// CPU backend: the FMA peak at the row's threads (`peak::fma_gflops`), measured right after
-    /// its samples (a VM's clock drifts by 10 % from minute to minute).
+    /// CPU backend: the FMA peak at the row's threads, measured before and after its samples
+    /// (`peak::around`: a VM's clock drifts by 10 % from minute to minute).
     pub peak: Option<f64>,
 }
 
@@ -295,9 +295,12 @@ pub fn run(
     for (algo, t) in cases {
         if cpu {
             for &th in threads {
-                let (single, torch_ms, gflop) = super::torch::with_threads(th, || {
-                    time_update(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples, torch.as_mut(), true)
-                })??;
+                let (timed, peak) = super::peak::around(th, || {
+                    super::torch::with_threads(th, || {
+                        time_update(&cpu_be, &|| {}, &algo, t, size, 1, Layout::Batched, samples, torch.as_mut(), true)
+                    })
+                });
+                let (single, torch_ms, gflop) = timed??;
                 rows.push(Row {
                     algo: algo.clone(),
                     t,
@@ -309,13 +312,16 @@ pub fn run(
                     single_ms: None,
                     counts: None,
                     gflop,
-                    peak: super::peak::fma_gflops(th),
+                    peak,
                 });
                 // both seed layouts (`train` picks per-seed on the CPU)
                 for layout in if seeds > 1 { vec![Layout::Batched, Layout::PerSeed] } else { vec![] } {
-                    let (ms, _, gflop) = super::torch::with_threads(th, || {
-                        time_update(&cpu_be, &|| {}, &algo, t, size, seeds, layout, samples, None, true)
-                    })??;
+                    let (timed, peak) = super::peak::around(th, || {
+                        super::torch::with_threads(th, || {
+                            time_update(&cpu_be, &|| {}, &algo, t, size, seeds, layout, samples, None, true)
+                        })
+                    });
+                    let (ms, _, gflop) = timed??;
                     let how = if layout == Layout::Batched { "batched" } else { "per seed" };
                     rows.push(Row {
                         algo: algo.clone(),
@@ -328,7 +334,7 @@ pub fn run(
                         single_ms: Some(single),
                         counts: None,
                         gflop,
-                        peak: super::peak::fma_gflops(th),
+                        peak,
                     });
                 }
             }
@@ -448,7 +454,7 @@ pub fn table(rep: &Report, size: Size) -> String {
             (Some(lo), Some(hi)) => {
                 let range = if hi - lo < 0.5 { format!("{hi:.0}") } else { format!("{lo:.0}-{hi:.0}") };
                 s += &format!(
-                    ";\npeak: FMA loops on a CPU row's threads at once, measured right after its samples ({range} GFLOP/s per thread).\n"
+                    ";\npeak: FMA loops on a CPU row's threads at once, the higher of two measurements, before and after its samples\n({range} GFLOP/s per thread).\n"
                 )
             }
             _ => s += ".\n",
