@@ -1,13 +1,13 @@
-//! The CPU's fused multiply-add peak, measured here: `bench update` reads the CPU backend's
-//! GFLOP/s against it, so that a table says how much of the machine an update uses, not only
-//! how it compares with PyTorch.
+//! The CPU's fused multiply-add peak, measured here: `bench update` and `bench rnn` read the
+//! CPU backend's GFLOP/s against it, so that a table says how much of the machine the work
+//! uses, not only how it compares with PyTorch.
 
 use crate::backend::scalar::Isa;
 
 /// GFLOP/s of `threads` threads running independent FMA chains at once with the vectors of
 /// the ISA the CPU backend's kernels take (`Isa::detect`; None where it has none: off x86-64),
-/// the best of three rounds of about 0.1 s each (0.2 s on AVX2). 12 chains per thread cover an FMA's latency
-/// on two pipes (4 cycles x 2 on the x86 cores seen so far).
+/// the best of three rounds of about 0.1 s each (0.2 s on AVX2). 12 chains per thread cover an
+/// FMA's latency on two pipes (4 cycles x 2 on the x86 cores seen so far).
 pub fn fma_gflops(threads: usize) -> Option<f64> {
     let isa = Isa::detect()?;
     let threads = threads.max(1);
