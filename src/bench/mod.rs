@@ -118,4 +118,14 @@ mod tests {
         assert_eq!(log.into_inner(), "fffooffooffo");
         assert_eq!(median, Some(3.0));
     }
+
+    #[test]
+    fn markdown_tables_leave_out_empty_columns() {
+        let rows = vec![
+            vec!["rsac".to_string(), "-".to_string(), "12.5".to_string()],
+            vec!["sac".to_string(), "-".to_string(), "3.0".to_string()],
+        ];
+        let t = super::markdown_table(&["algo", "dispatches", "ms"], &rows, &[0]);
+        assert_eq!(t, "| algo |   ms |\n|------|------|\n| rsac | 12.5 |\n| sac  |  3.0 |\n");
+    }
 }
