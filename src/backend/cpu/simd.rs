@@ -601,50 +601,32 @@ mod x86 {
         let (a, xp, bias) = (vec![0.1f32; rows * gh], vec![0.2f32; rows * gh], vec![0.01f32; gh]);
         let prev = vec![0.3f32; rows * h];
         let (mut c, mut hh, mut cache) = (vec![0f32; rows * h], vec![0f32; rows * h], vec![0f32; rows * gh]);
-        {
-            {
-                let t = std::time::Instant::now();
-                for _ in 0..calls {
-                    let input = TaskInput::Projected { xp: &xp, row: gh, gate: h };
-                    let (cr, hr) = (
-                        Rows { ptr: c.as_mut_ptr(), len: c.len(), row: h },
-                        Rows { ptr: hh.as_mut_ptr(), len: hh.len(), row: h },
-                    );
-                    let kr = with_cache.then_some(Rows { ptr: cache.as_mut_ptr(), len: cache.len(), row: gh });
-                    // SAFETY: the CPU has `isa` (asserted); the buffers hold every row and unit
-                    macro_rules! run {
-                        ($g:literal) => {
-                            unsafe {
-                                gates_task::<$g>(
-                                    isa,
-                                    Cell::Lstm,
-                                    rows,
-                                    n,
-                                    &a,
-                                    4 * n,
-                                    &input,
-                                    &bias,
-                                    h,
-                                    &prev,
-                                    Some(cr),
-                                    hr,
-                                    kr,
-                                )
-                            }
-                        };
+        let t = std::time::Instant::now();
+        for _ in 0..calls {
+            let input = TaskInput::Projected { xp: &xp, row: gh, gate: h };
+            let (cr, hr) = (
+                Rows { ptr: c.as_mut_ptr(), len: c.len(), row: h },
+                Rows { ptr: hh.as_mut_ptr(), len: hh.len(), row: h },
+            );
+            let kr = with_cache.then_some(Rows { ptr: cache.as_mut_ptr(), len: cache.len(), row: gh });
+            // SAFETY: the CPU has `isa` (asserted); the buffers hold every row and unit
+            macro_rules! run {
+                ($g:literal) => {
+                    unsafe {
+                        gates_task::<$g>(isa, Cell::Lstm, rows, n, &a, 4 * n, &input, &bias, h, &prev, Some(cr), hr, kr)
                     }
-                    match group {
-                        1 => run!(1),
-                        2 => run!(2),
-                        4 => run!(4),
-                        8 => run!(8),
-                        _ => panic!("lstm_gates_ns: group {group} is not 1, 2, 4 or 8"),
-                    }
-                }
-                std::hint::black_box((&c, &hh, &cache));
-                t.elapsed().as_secs_f64() / (calls * rows * n) as f64 * 1e9
+                };
+            }
+            match group {
+                1 => run!(1),
+                2 => run!(2),
+                4 => run!(4),
+                8 => run!(8),
+                _ => panic!("lstm_gates_ns: group {group} is not 1, 2, 4 or 8"),
             }
         }
+        std::hint::black_box((&c, &hh, &cache));
+        t.elapsed().as_secs_f64() / (calls * rows * n) as f64 * 1e9
     }
 
     /// `dst[k·ds + u] = src[u·ss + k]` for `u < rows`, `k < cols`: a transposed copy, in 16x16
