@@ -18,7 +18,10 @@
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
-use super::{simd, CpuBackend, CpuTensor, Pack, Scalar, GEMM_COLS};
+// the hand-vectorised gate kernels exist on x86-64 only
+#[cfg(target_arch = "x86_64")]
+use super::simd;
+use super::{CpuBackend, CpuTensor, Pack, Scalar, GEMM_COLS};
 use crate::backend::{Cell, RnnBackward, RnnForward, RnnShape, TensorView};
 
 /// A buffer the step threads share (see the module note for why this is sound).
