@@ -12,7 +12,7 @@
 #   Debian's arm64 multiarch packages; README "Platforms").
 # - Windows (x86_64-pc-windows-gnu): the library and the binary build (`cargo check`; Windows'
 #   DX12 path and everything cfg(unix) keeps out). The tests use Unix signals and are not built.
-# Installs (apt, only what is missing) gcc-aarch64-linux-gnu, libc6-dev-arm64-cross, qemu-user
+# Installs (scripts/setup.sh: apt, only what is missing) gcc-aarch64-linux-gnu, libc6-dev-arm64-cross, qemu-user
 # and gcc-mingw-w64-x86-64 (the C parts of the MCAP crate's zstd/lz4), and the two Rust targets
 # (rustup). Exit status 2 when those cannot be installed (no root, no network to the apt mirror
 # or to rustup's server), 1 when a build or a test fails.
@@ -21,18 +21,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 arm=aarch64-unknown-linux-gnu win=x86_64-pc-windows-gnu
 
-need=""
-for pkg in gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user gcc-mingw-w64-x86-64; do
-  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need="$need $pkg"
-done
-if [ -n "$need" ]; then
-  as_root=""; [ "$(id -u)" -eq 0 ] || as_root="sudo"
-  echo "check-targets: installing$need"
-  # shellcheck disable=SC2086 # one word per package
-  { $as_root env DEBIAN_FRONTEND=noninteractive apt-get update -qq &&
-    $as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $need; } ||
-    { echo "check-targets: could not install$need" >&2; exit 2; }
-fi
+scripts/setup.sh gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user gcc-mingw-w64-x86-64 ||
+  { echo "check-targets: could not install the cross tools" >&2; exit 2; }
 for t in $arm $win; do
   if ! rustup target list --installed 2>/dev/null | grep -qx "$t"; then
     rustup target add "$t" || { echo "check-targets: could not add the Rust target $t (rustup)" >&2; exit 2; }

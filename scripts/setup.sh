@@ -5,9 +5,12 @@
 # software adapter the GPU tests run on when there is no GPU), the Vulkan loader, and procps
 # (`kill`, with which tests/seeds.rs sends SIGTERM).
 # Runs apt-get directly as root, through sudo otherwise. Rust itself: https://rustup.rs
+# usage: scripts/setup.sh [PACKAGE ...]   (other packages instead of these, e.g. for
+# scripts/check-targets.sh)
 set -eu
 
 pkgs="gcc libc6-dev ca-certificates mesa-vulkan-drivers libvulkan1 procps"
+[ $# -eq 0 ] || pkgs="$*"
 
 need=""
 for pkg in $pkgs; do
