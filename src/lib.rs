@@ -4,6 +4,7 @@ pub mod algo;
 pub mod backend;
 pub mod bench;
 pub mod info;
+pub mod lock;
 pub mod metrics;
 pub mod nn;
 pub mod replay;

@@ -91,6 +91,17 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         episodes: usize,
     },
+    /// Where every run below the given folders stands: running (a process holds its run.lock),
+    /// done, stopped (resumable), diverged; the step it reached, its last and best evaluation,
+    /// its speed and, while it runs, the time left.
+    Status {
+        /// Run directories, folders holding runs (searched recursively), or glob patterns
+        #[arg(required = true, value_name = "RUN_DIR")]
+        runs: Vec<String>,
+        /// print JSON (every run's details) instead of a table
+        #[arg(long)]
+        json: bool,
+    },
     /// Sweeps: plan (algorithms x environments x seeds) into a folder, then run the tasks here
     /// (--local N) or as a Slurm job array (--slurm); `sweep run DIR --task N` runs one task,
     /// resumably; `sweep status DIR` shows progress.
@@ -405,6 +416,21 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 use std::io::Write;
                 let _ = std::io::stdout().flush();
                 std::process::exit(code);
+            }
+        }
+        Command::Status { runs, json } => {
+            let mut warnings = Vec::new();
+            let st = rocp_gpu::train::status::status(&runs, &mut warnings)?;
+            for w in &warnings {
+                eprintln!("warning: {w}");
+            }
+            if st.is_empty() {
+                anyhow::bail!("no run found in {}", runs.join(" "));
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&st)?);
+            } else {
+                print!("{}", rocp_gpu::train::status::table(&st));
             }
         }
         Command::Export { what: ExportWhat::Csv { run_dir } } => {

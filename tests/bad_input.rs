@@ -47,6 +47,8 @@ fn hashes(dir: &Path) -> BTreeMap<PathBuf, u64> {
             let p = e.unwrap().path();
             if p.is_dir() {
                 walk(root, &p, out);
+            } else if p.file_name().is_some_and(|n| n == "run.lock") {
+                // every process that takes the run's lock writes its pid there: not the run's data
             } else {
                 out.insert(
                     p.strip_prefix(root).unwrap().to_path_buf(),

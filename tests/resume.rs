@@ -1,6 +1,7 @@
 //! Checkpoints: a run killed (SIGKILL) in the middle of an episode and resumed produces the
 //! same metrics, step for step, as an uninterrupted run with the same seed (CPU backend); a
-//! corrupt checkpoint is detected and the previous good one is used.
+//! corrupt checkpoint is detected and the previous good one is used; a run being trained is
+//! locked against a second process, and `rocp-gpu status` follows it from running to done.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -121,4 +122,96 @@ fn corrupt_checkpoints_are_detected_and_skipped() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no manifest") && err.contains("hash mismatch"), "{err}");
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `rocp-gpu status DIR --json`'s one run.
+fn status_of(dir: &Path) -> serde_json::Value {
+    let out = Command::new(BIN).args(["status", "--json"]).arg(dir).output().unwrap();
+    assert!(out.status.success(), "status: {}", String::from_utf8_lossy(&out.stderr));
+    let mut v: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v.len(), 1, "{v:?}");
+    v.remove(0)
+}
+
+#[test]
+fn a_run_being_trained_is_locked_and_status_follows_it() {
+    let d = tmp("locked");
+    let mut child = common::start_held(&args("sac", "pendulum", &d), 750, std::slice::from_ref(&d), 600, "sac");
+    let st = status_of(&d);
+    assert_eq!(st["state"], "running", "{st}");
+    assert_eq!(st["checkpoint"], 600, "{st}");
+    assert!(st["step"].as_u64().unwrap() >= 700 && st["steps"] == 1200, "{st}");
+    assert!(st["last_eval_return"].is_number(), "{st}");
+    let holder = format!("pid {} on ", child.id());
+    assert!(st["note"].as_str().unwrap().starts_with(&holder), "{st}");
+    // a second process may not write into it: a resume names the holder, a fresh run refuses
+    let out = Command::new(BIN).args(["train", "--resume"]).arg(&d).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("is being trained by another process") && err.contains(&holder), "{err}");
+    let out = Command::new(BIN).args(args("sac", "pendulum", &d)).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("already holds a run"), "{err}");
+    // stopped by SIGTERM: a checkpoint where it stopped, resumable, then done
+    // SAFETY: kill(2) on the child this test started
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+    assert_eq!(child.wait().unwrap().code(), Some(75));
+    let st = status_of(&d);
+    assert_eq!(st["state"], "stopped", "{st}");
+    let at = st["checkpoint"].as_u64().unwrap();
+    assert!(at > 750 && at < 800 && st["step"] == at, "checkpointed where it stopped: {st}");
+    let table = Command::new(BIN).arg("status").arg(&d).output().unwrap();
+    let table = String::from_utf8_lossy(&table.stdout);
+    assert!(table.contains("1 run: 1 stopped") && table.contains("train --resume"), "{table}");
+    let out = Command::new(BIN).args(["train", "--resume"]).arg(&d).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    // its metrics hold everything up to the checkpoint: nothing to warn about
+    assert!(out.status.success() && !err.contains("warning"), "{err}");
+    let st = status_of(&d);
+    assert_eq!((st["state"].as_str(), st["step"].as_u64()), (Some("done"), Some(1200)), "{st}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn damaged_metrics_are_kept_aside_when_resuming() {
+    for damage in ["garbage", "truncated"] {
+        let d = tmp(&format!("damaged-{damage}"));
+        let mut child = common::start_held(&args("sac", "pendulum", &d), 750, std::slice::from_ref(&d), 600, "sac");
+        child.kill().unwrap();
+        child.wait().unwrap();
+        let path = d.join("metrics.mcap");
+        let bytes = std::fs::read(&path).unwrap();
+        let damaged = match damage {
+            "garbage" => b"not an MCAP file: a disk error or a bad copy".to_vec(),
+            // cut inside its first evaluations: what is left lacks the one before the checkpoint
+            _ => bytes[..bytes.len() / 2].to_vec(),
+        };
+        std::fs::write(&path, &damaged).unwrap();
+        let out = Command::new(BIN).args(["train", "--resume"]).arg(&d).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{damage}: {err}");
+        let said = match damage {
+            "garbage" => ["is not an MCAP file", "kept as"],
+            _ => ["lacks the evaluation at step 600", "copied to"],
+        };
+        assert!(said.iter().all(|w| err.contains(w)), "{damage}: {err}");
+        let aside: Vec<PathBuf> = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("metrics.mcap.unreadable-"))
+            .collect();
+        assert_eq!(aside.len(), 1, "{damage}: {aside:?}");
+        assert_eq!(std::fs::read(&aside[0]).unwrap(), damaged, "{damage}: the damaged file is kept as it was");
+        // the new metrics: what was readable up to the checkpoint, then the rest of the run
+        let (msgs, complete) = metrics::read(&path).unwrap();
+        assert!(complete && msgs.iter().any(|m| m.topic == "/eval" && m.get("step") == Some(1200.0)), "{damage}");
+        let first_eval = msgs.iter().find(|m| m.topic == "/eval").and_then(|m| m.get("step")).unwrap();
+        match damage {
+            "garbage" => {
+                assert!(msgs.iter().all(|m| m.get("step").unwrap() > 600.0), "only steps after the checkpoint")
+            }
+            _ => assert!(first_eval < 600.0, "the readable part is kept (first evaluation at {first_eval})"),
+        }
+        let _ = std::fs::remove_dir_all(&d);
+    }
 }

@@ -317,3 +317,50 @@ fn run_local_and_status_in_every_state() {
         let _ = std::fs::remove_dir_all(p);
     }
 }
+
+#[test]
+fn a_task_killed_before_its_first_checkpoint_starts_over() {
+    let d = tmp("early-kill");
+    let ds = d.display().to_string();
+    let mut plan =
+        vec!["sweep", "--algos", "sac", "--envs", "pendulum", "--seeds", "0", "--steps", "400", "--out", &ds];
+    plan.extend_from_slice(TINY);
+    ok(&plan);
+    let run = d.join("pendulum/sac/seed-0");
+    // held at step 50, in the warm-up, long before the first checkpoint (200); then SIGKILL
+    // to the runner and its training process, as a node failure or an out-of-memory kill
+    let mut child = {
+        use std::os::unix::process::CommandExt;
+        Command::new(BIN)
+            .args(["sweep", "run", &ds, "--task", "0"])
+            .env("RAYON_NUM_THREADS", "1")
+            .env("ROCP_HOLD", "50")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .process_group(0)
+            .spawn()
+            .unwrap()
+    };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !run.join("held").exists() {
+        assert!(child.try_wait().unwrap().is_none(), "the task ended before step 50");
+        assert!(Instant::now() < deadline, "not held at step 50 after 120 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // SAFETY: kill(2) on the process group the test started
+    assert_eq!(unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) }, 0);
+    child.wait().unwrap();
+    assert!(run.join("config.toml").exists() && !run.join("checkpoints/step-0000000200").exists());
+    // the retry clears what the killed run left and trains it from the start
+    ok(&["sweep", "run", &ds, "--task", "0"]);
+    let t = state(&d, 0);
+    assert_eq!(t.state, "done", "{t:?}");
+    let log = std::fs::read_to_string(d.join("tasks/task-0.log")).unwrap();
+    assert!(log.contains("no valid checkpoint") && log.contains("starting over"), "{log}");
+    let reference = tmp("early-kill-ref");
+    ok(&["train", "--config", run.join("config.toml").to_str().unwrap(), "--out", reference.to_str().unwrap()]);
+    assert_eq!(content(&run), content(&reference));
+    for p in [d, reference] {
+        let _ = std::fs::remove_dir_all(p);
+    }
+}

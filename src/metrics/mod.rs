@@ -139,6 +139,10 @@ impl Message {
 /// by a killed run yields the messages of its complete chunks.
 pub fn read(path: &Path) -> Result<(Vec<Message>, bool)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    // the reader checks the magic only lazily, and would take any file for an empty cut-off one
+    if !bytes.starts_with(mcap::MAGIC) {
+        bail!("{} is not an MCAP file (it does not start with MCAP's magic bytes)", path.display());
+    }
     let stream =
         mcap::MessageStream::new(&bytes).map_err(|e| anyhow!("{} is not an MCAP file: {e}", path.display()))?;
     let mut out = Vec::new();

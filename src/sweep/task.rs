@@ -94,42 +94,15 @@ pub fn seed_state(dir: &Path, plan_steps: u64) -> (SeedState, u64) {
     }
 }
 
-/// Take the task's lock (waiting up to 2 s for a `sweep status` that holds it for a moment);
-/// None when another process holds it. A filesystem without locks only gets a warning.
-pub(crate) fn try_lock(sweep: &Path, id: usize, wait: Duration) -> Result<Option<File>> {
-    let path = task_file(sweep, id, "lock");
-    let f = OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .with_context(|| format!("opening {}", path.display()))?;
-    let t0 = Instant::now();
-    loop {
-        match f.try_lock() {
-            Ok(()) => return Ok(Some(f)),
-            Err(std::fs::TryLockError::WouldBlock) if t0.elapsed() < wait => {
-                std::thread::sleep(Duration::from_millis(50))
-            }
-            Err(std::fs::TryLockError::WouldBlock) => return Ok(None),
-            Err(std::fs::TryLockError::Error(e)) => {
-                eprintln!("warning: {}: cannot lock ({e}); not guarding against a second runner", path.display());
-                return Ok(Some(f));
-            }
-        }
-    }
+/// Take the task's lock (waiting a moment for a `sweep status` that holds it to look); None
+/// when another process holds it.
+pub(crate) fn try_lock(sweep: &Path, id: usize) -> Result<Option<File>> {
+    crate::lock::try_lock(&task_file(sweep, id, "lock"), crate::lock::LOOK_WAIT)
 }
 
 /// Whether a process holds the task's lock: None when that cannot be told (no locks here).
 pub(crate) fn lock_held(sweep: &Path, id: usize) -> Option<bool> {
-    let Ok(f) = File::open(task_file(sweep, id, "lock")) else {
-        return Some(false);
-    };
-    match f.try_lock_shared() {
-        Ok(()) => Some(false),
-        Err(std::fs::TryLockError::WouldBlock) => Some(true),
-        Err(std::fs::TryLockError::Error(_)) => None,
-    }
+    crate::lock::is_held(&task_file(sweep, id, "lock"))
 }
 
 /// What a task's seeds came to.
@@ -249,11 +222,17 @@ fn config_differences(dir: &Path, cfg: &crate::train::Config) -> Vec<String> {
     keys.into_iter().cloned().collect()
 }
 
-/// Remove what a run that never reached a valid checkpoint left (its metrics, partial
-/// checkpoints), so that it starts over cleanly.
+/// Remove what a run that never reached a valid checkpoint left (its config, metrics, partial
+/// checkpoints), so that it starts over cleanly: `train --out` refuses a folder that holds any
+/// of them. A run whose lock a process holds is left alone.
 fn clear_partial(dir: &Path) -> Result<bool> {
+    if crate::lock::is_held(&dir.join(crate::train::RUN_LOCK)) == Some(true) {
+        let who = crate::lock::holder(&dir.join(crate::train::RUN_LOCK)).unwrap_or_default();
+        bail!("{} is being trained by another process ({who}) outside this sweep", dir.display());
+    }
     let mut removed = false;
-    for p in [dir.join("metrics.mcap"), dir.join("checkpoints")] {
+    for name in ["metrics.mcap", "metrics.mcap.tmp", "checkpoints", "config.toml", "batch.json"] {
+        let p = dir.join(name);
         if p.is_dir() {
             std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
             removed = true;
@@ -387,7 +366,7 @@ pub fn run_task(sweep: &Path, id: usize) -> Result<i32> {
     std::fs::create_dir_all(sweep.join("tasks"))?;
     let host = hostname();
     let prev = TaskRecord::load(sweep, id);
-    let Some(_lock) = try_lock(sweep, id, Duration::from_secs(2))? else {
+    let Some(_lock) = try_lock(sweep, id)? else {
         let who = prev.as_ref().map(|r| format!(" (pid {} on {})", r.pid, r.host)).unwrap_or_default();
         bail!("task {id} is already running{who}");
     };

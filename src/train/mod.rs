@@ -8,6 +8,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod eval;
+pub mod status;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -370,7 +371,7 @@ impl<B: Backend> SeedRun<B> {
         // all (a failed write leaves the old metrics in place)
         let path = dir.join("metrics.mcap");
         let tmp = dir.join("metrics.mcap.tmp");
-        let (old, _) = crate::metrics::read(&path).unwrap_or_default();
+        let old = self.kept_metrics(&path, step)?;
         let mut m = MetricsWriter::create(&tmp, run_metadata(be, &self.cfg))?;
         for msg in old.iter().filter(|m| m.get("step").map(|s| s as u64 <= step).unwrap_or(false)) {
             let fields: Vec<(&str, Option<f64>)> = msg
@@ -386,6 +387,40 @@ impl<B: Backend> SeedRun<B> {
         eprintln!("resuming {} from {} (step {step})", dir.display(), ckpt.display());
         self.metrics = Some(m);
         Ok(())
+    }
+
+    /// The messages of `path` a resume from the checkpoint at `step` keeps. Nothing is lost
+    /// unread: a file that cannot be read is moved aside, and one that lacks the evaluation just
+    /// before the checkpoint (flushed before it was taken, so there unless the file was damaged)
+    /// is copied aside, both with a warning; what is readable of it is kept.
+    fn kept_metrics(&self, path: &Path, step: u64) -> Result<Vec<crate::metrics::Message>> {
+        let aside = || path.with_extension(format!("mcap.unreadable-{}", crate::sweep::now_unix()));
+        let old = match crate::metrics::read(path) {
+            Ok((old, _)) => old,
+            Err(_) if !path.exists() => {
+                eprintln!("warning: {} is missing: the resumed metrics start at step {step}", path.display());
+                return Ok(Vec::new());
+            }
+            Err(e) => {
+                let to = aside();
+                std::fs::rename(path, &to)
+                    .with_context(|| format!("{e:#}; and moving it to {} failed", to.display()))?;
+                eprintln!("warning: {e:#}; kept as {}, and the resumed metrics start at step {step}", to.display());
+                return Ok(Vec::new());
+            }
+        };
+        let last_eval = step.checked_div(self.cfg.eval_every).unwrap_or(0) * self.cfg.eval_every;
+        if last_eval > 0 && !old.iter().any(|m| m.topic == "/eval" && m.get("step") == Some(last_eval as f64)) {
+            let to = aside();
+            std::fs::copy(path, &to).with_context(|| format!("copying {} to {}", path.display(), to.display()))?;
+            eprintln!(
+                "warning: {} lacks the evaluation at step {last_eval}, before the checkpoint at {step} (a damaged \
+                 file?): its readable part is kept, the whole file copied to {}",
+                path.display(),
+                to.display()
+            );
+        }
+        Ok(old)
     }
 
     /// Act (uniform random during warm-up), step the environment, store the transition; at an
@@ -584,6 +619,12 @@ pub fn train_seeds<B: Backend>(
     let cfgs: Vec<Config> = seeds.iter().map(|&s| Config { seed: s, seeds: None, ..cfg.clone() }).collect();
     let dirs = dirs.map(|d| d.into_iter().map(Some).collect()).unwrap_or_else(|| vec![None; seeds.len()]);
     anyhow::ensure!(dirs.len() == seeds.len(), "one run directory per seed");
+    let paths: Vec<PathBuf> = dirs.iter().flatten().cloned().collect();
+    let _locks = lock_runs(&paths)?;
+    // checked again under the lock: another fresh `train` may have started there meanwhile
+    for d in &paths {
+        checkpoint::ensure_no_run(d)?;
+    }
     let (mut learners, mut runs) = prepare(be, cfgs, dirs)?;
     let names: Vec<String> = runs
         .iter()
@@ -605,6 +646,32 @@ pub fn check_seeds(seeds: &[u64]) -> Result<()> {
         bail!("seed {} is given twice: every seed of a run must differ", w[0]);
     }
     Ok(())
+}
+
+/// The lock file in a run directory, held by the process that trains the run.
+pub const RUN_LOCK: &str = "run.lock";
+
+/// Hold each run directory's `run.lock` (creating the directory) for as long as the returned
+/// files live, so that no second process writes into a run being trained: a `train --resume` of
+/// it, a fresh `train --out` there or a sweep's retry stops with who holds it. The OS releases
+/// the locks when the process ends, however it ends.
+fn lock_runs(dirs: &[PathBuf]) -> Result<Vec<std::fs::File>> {
+    let mut held = Vec::new();
+    for d in dirs {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+        let path = d.join(RUN_LOCK);
+        match crate::lock::try_lock(&path, crate::lock::LOOK_WAIT)? {
+            Some(f) => held.push(f),
+            None => bail!(
+                "{d} is being trained by another process ({who}); `rocp-gpu status {d}` shows how far it is. \
+                 Stop that process first (Ctrl-C or SIGTERM: it checkpoints, and `rocp-gpu train --resume {d}` \
+                 continues it)",
+                d = d.display(),
+                who = crate::lock::holder(&path).unwrap_or_else(|| "its pid is not written".into())
+            ),
+        }
+    }
+    Ok(held)
 }
 
 /// Continue the run in `run_dir` from its newest valid checkpoint, to its configured `steps`.
@@ -664,6 +731,7 @@ fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: bool) -> Result<
     if cfgs.is_empty() {
         return Ok(failed);
     }
+    let _locks = lock_runs(&live_dirs)?;
     let base = Config { seed: 0, ..cfgs[0].clone() };
     for (c, d) in cfgs.iter().zip(&live_dirs) {
         anyhow::ensure!(
