@@ -69,6 +69,21 @@ fn content(run: &Path) -> Vec<metrics::MessageContent> {
     v
 }
 
+/// `sweep run DIR --task ID` in a process group of its own (signalled as a whole, as Slurm and
+/// Ctrl-C do), its training held after step `hold` (`ROCP_HOLD`).
+fn start_task(dir: &str, id: usize, hold: u64) -> std::process::Child {
+    use std::os::unix::process::CommandExt;
+    Command::new(BIN)
+        .args(["sweep", "run", dir, "--task", &id.to_string()])
+        .env("RAYON_NUM_THREADS", "1")
+        .env("ROCP_HOLD", hold.to_string())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap()
+}
+
 /// Set task `id`'s own overrides in DIR/sweep.toml (what a user may edit).
 fn set_task_overrides(dir: &Path, id: usize, sets: &[&str]) {
     let path = dir.join("sweep.toml");
@@ -239,20 +254,9 @@ fn run_local_and_status_in_every_state() {
     assert_eq!(state(&d, 2).state, "not started");
 
     // running, then stopped by SIGTERM to its process group (as Slurm and Ctrl-C signal)
-    let mut child = {
-        use std::os::unix::process::CommandExt;
-        Command::new(BIN)
-            .args(["sweep", "run", &ds, "--task", "2"])
-            .env("RAYON_NUM_THREADS", "1")
-            // held after step 450, past the checkpoint at 400, until the SIGTERM below: it
-            // cannot finish before it is stopped, however fast the machine
-            .env("ROCP_HOLD", "450")
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .process_group(0)
-            .spawn()
-            .unwrap()
-    };
+    // held after step 450, past the checkpoint at 400, until the SIGTERM below: it cannot
+    // finish before it is stopped, however fast the machine
+    let mut child = start_task(&ds, 2, 450);
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
         let t = state(&d, 2);
@@ -329,18 +333,7 @@ fn a_task_killed_before_its_first_checkpoint_starts_over() {
     let run = d.join("pendulum/sac/seed-0");
     // held at step 50, in the warm-up, long before the first checkpoint (200); then SIGKILL
     // to the runner and its training process, as a node failure or an out-of-memory kill
-    let mut child = {
-        use std::os::unix::process::CommandExt;
-        Command::new(BIN)
-            .args(["sweep", "run", &ds, "--task", "0"])
-            .env("RAYON_NUM_THREADS", "1")
-            .env("ROCP_HOLD", "50")
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .process_group(0)
-            .spawn()
-            .unwrap()
-    };
+    let mut child = start_task(&ds, 0, 50);
     let deadline = Instant::now() + Duration::from_secs(120);
     while !run.join("held").exists() {
         assert!(child.try_wait().unwrap().is_none(), "the task ended before step 50");
