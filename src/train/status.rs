@@ -57,8 +57,9 @@ pub fn status(inputs: &[String], warnings: &mut Vec<String>) -> Result<Vec<RunSt
 }
 
 fn of_run(dir: &Path, run: &crate::report::runs::Run) -> RunStatus {
+    let newest = checkpoint_steps(dir).last().copied();
     // a checkpoint taken mid-episode (a stop) may be past the last logged step
-    let step = run.last_step().max(checkpoint_steps(dir).last().copied().unwrap_or(0));
+    let step = run.last_step().max(newest.unwrap_or(0));
     let evals = run.series("/eval", "eval_return_mean");
     let last_eval = evals.last().copied();
     let best = evals.iter().map(|e| e.1).reduce(f64::max);
@@ -70,7 +71,6 @@ fn of_run(dir: &Path, run: &crate::report::runs::Run) -> RunStatus {
         .map(|d| d.as_secs());
     let lock = dir.join(RUN_LOCK);
     let running = crate::lock::is_held(&lock) == Some(true);
-    let newest = checkpoint_steps(dir).last().copied();
     let finished = run.complete && run.budget.is_some_and(|b| step >= b);
     let (state, checkpoint, note) = if running {
         ("running", newest, crate::lock::holder(&lock))
