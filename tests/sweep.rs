@@ -357,3 +357,70 @@ fn a_task_killed_before_its_first_checkpoint_starts_over() {
         let _ = std::fs::remove_dir_all(p);
     }
 }
+
+#[test]
+fn a_run_trained_outside_the_sweep_shows_running_and_is_left_to_its_process() {
+    let d = tmp("outside");
+    let ds = d.display().to_string();
+    let mut plan =
+        vec!["sweep", "--algos", "sac", "--envs", "pendulum", "--seeds", "0", "--steps", "400", "--out", &ds];
+    plan.extend_from_slice(TINY);
+    ok(&plan);
+    let run = d.join("pendulum/sac/seed-0");
+    let wait_held = |child: &mut std::process::Child, step: u64| {
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while std::fs::read_to_string(run.join("held")).ok().as_deref() != Some(&step.to_string()) {
+            assert!(child.try_wait().unwrap().is_none(), "ended before step {step}");
+            assert!(Instant::now() < deadline, "not held at step {step} after 120 s");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    // the task reaches its checkpoint at 200 and is killed (a node failure)
+    let mut task = start_task(&ds, 0, 250);
+    wait_held(&mut task, 250);
+    // SAFETY: kill(2) on the process group the test started
+    assert_eq!(unsafe { libc::kill(-(task.id() as i32), libc::SIGKILL) }, 0);
+    task.wait().unwrap();
+    // (its training process, killed with it, lets go of the run lock as it exits)
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while state(&d, 0).state != "stopped" {
+        assert!(Instant::now() < deadline, "{:?}", state(&d, 0));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let record = std::fs::read_to_string(d.join("tasks/task-0.json")).unwrap();
+    // then someone resumes the run by hand, outside the sweep
+    let mut by_hand = Command::new(BIN)
+        .args(["train", "--resume", run.to_str().unwrap()])
+        .env("RAYON_NUM_THREADS", "1")
+        .env("ROCP_HOLD", "300")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_held(&mut by_hand, 300);
+    let t = state(&d, 0);
+    assert_eq!(t.state, "running", "{t:?}");
+    let note = t.outside.clone().expect("the outside process is named");
+    assert!(note.contains("outside the sweep") && note.contains(&format!("pid {}", by_hand.id())), "{note}");
+    let table = ok(&["sweep", "status", &ds]);
+    assert!(table.contains("running") && table.contains(&format!("pid {}", by_hand.id())), "{table}");
+    // the sweep refuses to train it a second time, and leaves its record as it was
+    let o = rocp(&["sweep", "run", &ds, "--task", "0"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("trained outside the sweep") && err.contains(&format!("pid {}", by_hand.id())), "{err}");
+    assert_eq!(std::fs::read_to_string(d.join("tasks/task-0.json")).unwrap(), record);
+    // `--local` leaves it alone too, naming the process
+    let o = rocp(&["sweep", "run", &ds, "--local", "1"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && err.contains("already running") && err.contains("outside the sweep"), "{err}");
+    // once that process stops, the task is the sweep's again and finishes
+    // SAFETY: kill(2) on the child the test started
+    assert_eq!(unsafe { libc::kill(by_hand.id() as i32, libc::SIGTERM) }, 0);
+    assert_eq!(by_hand.wait().unwrap().code(), Some(75));
+    assert_eq!(state(&d, 0).state, "stopped");
+    ok(&["sweep", "run", &ds, "--task", "0"]);
+    let t = state(&d, 0);
+    assert_eq!((t.state.as_str(), t.seeds[0].step), ("done", 400), "{t:?}");
+    let _ = std::fs::remove_dir_all(d);
+}

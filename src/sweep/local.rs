@@ -28,12 +28,11 @@ pub fn run_local(sweep: &Path, jobs: usize) -> Result<i32> {
         .filter(|t| match t.state.as_str() {
             "done" => false,
             "running" => {
-                eprintln!(
-                    "task {}: already running (pid {} on {}), left alone",
-                    t.id,
-                    t.pid.unwrap_or(0),
-                    t.host.clone().unwrap_or_default()
-                );
+                let who = t
+                    .outside
+                    .clone()
+                    .unwrap_or_else(|| format!("pid {} on {}", t.pid.unwrap_or(0), t.host.clone().unwrap_or_default()));
+                eprintln!("task {}: already running ({who}), left alone", t.id);
                 false
             }
             _ => true,

@@ -42,6 +42,9 @@ pub struct TaskStatus {
     pub slurm_job: Option<String>,
     pub exit_code: Option<i32>,
     pub message: Option<String>,
+    /// A run of the task being trained by a process outside the sweep (a `train --resume` of
+    /// its folder by hand): that run's folder and its run lock's holder.
+    pub outside: Option<String>,
     pub seeds: Vec<SeedStatus>,
 }
 
@@ -69,6 +72,18 @@ fn seed_status(sweep: &Path, plan: &Plan, task: &super::Task, seed: u64) -> Seed
     SeedStatus { seed, dir, state: state.into(), step, steps, checkpoint, last_eval_step, last_eval_return }
 }
 
+/// The first of the task's runs whose run lock a process holds, with the holder: a task whose
+/// own lock is free is then being trained outside the sweep.
+pub(crate) fn trained_outside(sweep: &Path, task: &super::Task) -> Option<String> {
+    task.seeds.iter().find_map(|&seed| {
+        let lock = Plan::run_dir(sweep, task, seed).join(crate::train::RUN_LOCK);
+        (crate::lock::is_held(&lock) == Some(true)).then(|| {
+            let who = crate::lock::holder(&lock).unwrap_or_else(|| "holder unknown".into());
+            format!("{} trained outside the sweep ({who})", Plan::run_dir(sweep, task, seed).display())
+        })
+    })
+}
+
 /// The status of every task of the sweep in `sweep`.
 pub fn status(sweep: &Path) -> Result<Vec<TaskStatus>> {
     let plan = Plan::load(sweep)?;
@@ -86,6 +101,8 @@ pub fn status(sweep: &Path) -> Result<Vec<TaskStatus>> {
             (None, Some(r)) if r.host == host => signals::alive(r.pid),
             (_, Some(r)) => now_unix().saturating_sub(r.updated) < STALE_S,
         };
+        let outside = if running { None } else { trained_outside(sweep, task) };
+        let running = running || outside.is_some();
         let all_done = seeds.iter().all(|s| s.state == "done");
         let any_started = seeds.iter().any(|s| s.state != "new");
         let rstate = rec.as_ref().map(|r| r.state.as_str());
@@ -118,6 +135,7 @@ pub fn status(sweep: &Path) -> Result<Vec<TaskStatus>> {
             slurm_job: rec.as_ref().and_then(|r| r.slurm_job.clone()),
             exit_code: rec.as_ref().and_then(|r| r.exit_code).filter(|_| state != "running"),
             message,
+            outside,
             seeds,
         });
     }
@@ -151,9 +169,14 @@ pub fn table(tasks: &[TaskStatus]) -> String {
             }
         };
         let mut note = match t.state.as_str() {
-            "running" => {
-                format!("{}pid {}", t.host.as_ref().map(|h| format!("{h} ")).unwrap_or_default(), t.pid.unwrap_or(0))
-            }
+            "running" => match &t.outside {
+                Some(o) => o.clone(),
+                None => format!(
+                    "{}pid {}",
+                    t.host.as_ref().map(|h| format!("{h} ")).unwrap_or_default(),
+                    t.pid.unwrap_or(0)
+                ),
+            },
             _ => t.message.clone().unwrap_or_default(),
         };
         if t.attempts > 1 {

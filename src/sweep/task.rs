@@ -376,6 +376,11 @@ pub fn run_task(sweep: &Path, id: usize) -> Result<i32> {
             bail!("task {id} is running on {} (pid {}, heartbeat {age} s ago)", r.host, r.pid);
         }
     }
+    // a run of the task trained by hand (`train --resume` of its folder) is left to that process:
+    // refused here before anything is written, so the task's record stays as it was
+    if let Some(who) = super::status::trained_outside(sweep, task) {
+        bail!("task {id}: {who}; stop that process first, or let it finish (the task is done when its runs are)");
+    }
     // a task whose seeds are all finished is done: nothing to start
     let finished = task.seeds.iter().all(|&s| {
         let steps = plan.run_config(task, s).map(|c| c.steps).unwrap_or(u64::MAX);

@@ -40,7 +40,7 @@ pub struct Config {
     pub episode_sampling: EpisodeSampling,
     pub eval_every: u64,
     pub eval_episodes: usize,
-    /// steps between checkpoints (taken at the next episode end; always one at the end)
+    /// steps between checkpoints (at that step, anywhere in an episode; always one at the end)
     pub checkpoint_every: u64,
     // agent
     pub cell: CellName,
