@@ -31,6 +31,28 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
     h
 }
 
+/// Make a written file's data durable (fsync): a power cut or a node crash after this cannot
+/// leave it empty or half written. Opened for writing, as Windows needs for its flush.
+pub fn sync_file(path: &Path) -> Result<()> {
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("syncing {} to disk", path.display()))
+}
+
+/// Make a folder's entries durable (fsync of the folder: the files created or renamed in it).
+/// Windows has no such call, and its file system journals renames itself.
+pub fn sync_dir(path: &Path) -> Result<()> {
+    #[cfg(unix)]
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("syncing {} to disk", path.display()))?;
+    #[cfg(not(unix))]
+    let _ = path;
+    Ok(())
+}
+
 /// Write named f64 arrays as one safetensors file.
 pub fn write_arrays(path: &Path, arrays: &[(&str, Vec<f64>)], meta: BTreeMap<String, String>) -> Result<()> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = arrays

@@ -44,6 +44,8 @@ pub struct MetricsWriter {
     w: Option<mcap::Writer<BufWriter<File>>>,
     channels: BTreeMap<&'static str, u16>,
     seq: u32,
+    /// The same open file, for `sync` (a handle, not the path: the file may have been renamed)
+    file: File,
     pub path: PathBuf,
 }
 
@@ -55,6 +57,7 @@ impl MetricsWriter {
     /// Create `path` and write the run's metadata (`name` = "run").
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<MetricsWriter> {
         let f = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let file = f.try_clone().with_context(|| format!("opening {}", path.display()))?;
         let start = || -> Result<_> {
             let mut w = mcap::WriteOptions::new()
                 .compression(Some(mcap::Compression::Zstd))
@@ -71,7 +74,7 @@ impl MetricsWriter {
             Ok((w, channels))
         };
         let (w, channels) = start().with_context(|| format!("writing {}", path.display()))?;
-        Ok(MetricsWriter { w: Some(w), channels, seq: 0, path: path.to_path_buf() })
+        Ok(MetricsWriter { w: Some(w), channels, seq: 0, file, path: path.to_path_buf() })
     }
 
     /// One message on `topic`; `None` fields are left out (e.g. Q2 for DDPG).
@@ -98,11 +101,18 @@ impl MetricsWriter {
         Ok(())
     }
 
-    /// Close the current chunk and flush it to disk.
+    /// Close the current chunk and hand it to the OS (a kill after this loses nothing; see `sync`).
     pub fn flush(&mut self) -> Result<()> {
         let path = &self.path;
         self.w.as_mut().expect("writer open").flush().with_context(|| format!("writing {}", path.display()))?;
         Ok(())
+    }
+
+    /// Flush, then make what is written durable (fsync): taken before each checkpoint, so that
+    /// after a power cut the metrics still reach the checkpoint a resume continues from.
+    pub fn sync(&mut self) -> Result<()> {
+        self.flush()?;
+        self.file.sync_all().with_context(|| format!("syncing {} to disk", self.path.display()))
     }
 
     /// Write the summary and footer.

@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::store::fnv1a;
+use crate::store::{fnv1a, sync_dir, sync_file};
 
 #[derive(Serialize, Deserialize)]
 struct Manifest {
@@ -33,23 +33,30 @@ struct Manifest {
 /// Finish a checkpoint written into `tmp`: hash its files, write the manifest, move it into
 /// place as `checkpoints/step-N`, and keep the two newest. Until the rename, the checkpoint is
 /// a folder `latest_valid` never looks at; an error on the way (a full disk, a file-size limit)
-/// leaves the previous checkpoints as they were.
+/// leaves the previous checkpoints as they were. Every file, and the rename, is on disk
+/// (fsync) before an older checkpoint is deleted: a power cut or a crashed node at any point
+/// leaves at least one valid checkpoint, where the OS's write-back alone could hold back both
+/// of the newest two.
 pub fn commit(run_dir: &Path, tmp: &Path, step: u64) -> Result<PathBuf> {
     let mut files = BTreeMap::new();
     for e in std::fs::read_dir(tmp).with_context(|| format!("reading {}", tmp.display()))? {
         let p = e?.path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
         let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        sync_file(&p)?;
         files.insert(name, format!("{:016x}", fnv1a(&bytes)));
     }
     let manifest = tmp.join("manifest.json");
     std::fs::write(&manifest, serde_json::to_string_pretty(&Manifest { step, files })?)
         .with_context(|| format!("writing {}", manifest.display()))?;
+    sync_file(&manifest)?;
+    sync_dir(tmp)?;
     let dst = run_dir.join("checkpoints").join(format!("step-{step:010}"));
     if dst.exists() {
         std::fs::remove_dir_all(&dst).with_context(|| format!("removing {}", dst.display()))?;
     }
     std::fs::rename(tmp, &dst).with_context(|| format!("moving checkpoint to {}", dst.display()))?;
+    sync_dir(&run_dir.join("checkpoints"))?;
     let mut all = list(run_dir)?;
     while all.len() > 2 {
         let old = all.remove(0);

@@ -382,8 +382,10 @@ impl<B: Backend> SeedRun<B> {
                 .collect();
             m.log(&msg.topic, msg.get("step").unwrap() as u64, msg.get("wall_s").unwrap_or(0.0), &fields)?;
         }
-        m.flush()?;
+        m.sync()?;
         std::fs::rename(&tmp, &path).with_context(|| format!("replacing {} with {}", path.display(), tmp.display()))?;
+        crate::store::sync_dir(&dir)?;
+        m.path = path;
         eprintln!("resuming {} from {} (step {step})", dir.display(), ckpt.display());
         self.metrics = Some(m);
         Ok(())
@@ -567,9 +569,10 @@ impl<B: Backend> SeedRun<B> {
     fn checkpoint(&mut self, be: &B, agent: &Agent<B>, s: usize, wall_s: f64) -> Result<()> {
         let Some(dir) = self.dir.clone() else { return Ok(()) };
         // everything logged up to this step must be on disk before the checkpoint that a
-        // resume keeps it for (a kill after the checkpoint would lose it otherwise)
+        // resume keeps it for (a kill after the checkpoint would lose it otherwise; a power
+        // cut too, hence the fsync)
         if let Some(m) = self.metrics.as_mut() {
-            m.flush()?;
+            m.sync()?;
         }
         self.ls.wall_s = wall_s;
         self.ls.replay_rng = self.replay_rng.position();
