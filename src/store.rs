@@ -34,23 +34,28 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
 /// Make a written file's data durable (fsync): a power cut or a node crash after this cannot
 /// leave it empty or half written. Opened for writing, as Windows needs for its flush.
 pub fn sync_file(path: &Path) -> Result<()> {
-    std::fs::OpenOptions::new()
-        .write(true)
-        .open(path)
-        .and_then(|f| f.sync_all())
-        .with_context(|| format!("syncing {} to disk", path.display()))
+    let r = std::fs::OpenOptions::new().write(true).open(path).and_then(|f| f.sync_all());
+    unsupported_is_ok(r).with_context(|| format!("syncing {} to disk", path.display()))
 }
 
 /// Make a folder's entries durable (fsync of the folder: the files created or renamed in it).
 /// Windows has no such call, and its file system journals renames itself.
 pub fn sync_dir(path: &Path) -> Result<()> {
     #[cfg(unix)]
-    std::fs::File::open(path)
-        .and_then(|f| f.sync_all())
+    unsupported_is_ok(std::fs::File::open(path).and_then(|f| f.sync_all()))
         .with_context(|| format!("syncing {} to disk", path.display()))?;
     #[cfg(not(unix))]
     let _ = path;
     Ok(())
+}
+
+/// A file system that cannot fsync (some FUSE and network mounts answer EINVAL or ENOTSUP) is
+/// no error: the files are written all the same, only not known to be on disk. An I/O error is.
+fn unsupported_is_ok(r: std::io::Result<()>) -> std::io::Result<()> {
+    match r {
+        Err(e) if matches!(e.kind(), std::io::ErrorKind::Unsupported | std::io::ErrorKind::InvalidInput) => Ok(()),
+        r => r,
+    }
 }
 
 /// Write named f64 arrays as one safetensors file.
