@@ -84,6 +84,20 @@ fn start_task(dir: &str, id: usize, hold: u64) -> std::process::Child {
         .unwrap()
 }
 
+/// SIGKILL a task started by `start_task` with its training process (a node failure, an
+/// out-of-memory kill), and wait until that process is gone too: it is the runner's child, not
+/// ours, and lets go of the run lock of `run` as it exits.
+fn kill_task(mut child: std::process::Child, run: &Path) {
+    // SAFETY: kill(2) on the process group the test started
+    assert_eq!(unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) }, 0);
+    child.wait().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while rocp_gpu::lock::is_held(&run.join(rocp_gpu::train::RUN_LOCK)) == Some(true) {
+        assert!(Instant::now() < deadline, "the killed training process still holds {}", run.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Set task `id`'s own overrides in DIR/sweep.toml (what a user may edit).
 fn set_task_overrides(dir: &Path, id: usize, sets: &[&str]) {
     let path = dir.join("sweep.toml");
@@ -340,9 +354,7 @@ fn a_task_killed_before_its_first_checkpoint_starts_over() {
         assert!(Instant::now() < deadline, "not held at step 50 after 120 s");
         std::thread::sleep(Duration::from_millis(20));
     }
-    // SAFETY: kill(2) on the process group the test started
-    assert_eq!(unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) }, 0);
-    child.wait().unwrap();
+    kill_task(child, &run);
     assert!(run.join("config.toml").exists() && !run.join("checkpoints/step-0000000200").exists());
     // the retry clears what the killed run left and trains it from the start
     ok(&["sweep", "run", &ds, "--task", "0"]);
@@ -378,15 +390,8 @@ fn a_run_trained_outside_the_sweep_shows_running_and_is_left_to_its_process() {
     // the task reaches its checkpoint at 200 and is killed (a node failure)
     let mut task = start_task(&ds, 0, 250);
     wait_held(&mut task, 250);
-    // SAFETY: kill(2) on the process group the test started
-    assert_eq!(unsafe { libc::kill(-(task.id() as i32), libc::SIGKILL) }, 0);
-    task.wait().unwrap();
-    // (its training process, killed with it, lets go of the run lock as it exits)
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while state(&d, 0).state != "stopped" {
-        assert!(Instant::now() < deadline, "{:?}", state(&d, 0));
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    kill_task(task, &run);
+    assert_eq!(state(&d, 0).state, "stopped");
     let record = std::fs::read_to_string(d.join("tasks/task-0.json")).unwrap();
     // then someone resumes the run by hand, outside the sweep
     let mut by_hand = Command::new(BIN)

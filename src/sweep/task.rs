@@ -377,9 +377,14 @@ pub fn run_task(sweep: &Path, id: usize) -> Result<i32> {
         }
     }
     // a run of the task trained by hand (`train --resume` of its folder) is left to that process:
-    // refused here before anything is written, so the task's record stays as it was
-    if let Some(who) = super::status::trained_outside(sweep, task) {
-        bail!("task {id}: {who}; stop that process first, or let it finish (the task is done when its runs are)");
+    // refused here before anything is written, so the task's record stays as it was (a training
+    // process killed a moment ago, with its runner, gets the time to exit and let go of its lock)
+    let t0 = Instant::now();
+    while let Some(who) = super::status::trained_outside(sweep, task) {
+        if t0.elapsed() >= crate::lock::LOOK_WAIT {
+            bail!("task {id}: {who}; stop that process first, or let it finish (the task is done when its runs are)");
+        }
+        std::thread::sleep(Duration::from_millis(50));
     }
     // a task whose seeds are all finished is done: nothing to start
     let finished = task.seeds.iter().all(|&s| {
