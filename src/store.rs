@@ -152,3 +152,31 @@ pub fn load_params<B: Backend>(be: &B, ps: &mut Params<B>, path: &Path) -> Resul
         .ok_or_else(|| anyhow!("{}: missing adam_step", path.display()))?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_file_system_without_fsync_is_no_error_but_an_io_error_is() {
+        use std::io::{Error, ErrorKind};
+        #[cfg(unix)]
+        for errno in [libc::EINVAL, libc::ENOTSUP, libc::ENOSYS] {
+            assert!(unsupported_is_ok(Err(Error::from_raw_os_error(errno))).is_ok(), "errno {errno}");
+        }
+        #[cfg(unix)]
+        for errno in [libc::EIO, libc::ENOSPC, libc::EDQUOT] {
+            assert!(unsupported_is_ok(Err(Error::from_raw_os_error(errno))).is_err(), "errno {errno}");
+        }
+        assert!(unsupported_is_ok(Err(Error::from(ErrorKind::Unsupported))).is_ok());
+        assert!(unsupported_is_ok(Err(Error::other("disk on fire"))).is_err());
+        // and a real file and folder sync
+        let d = std::env::temp_dir().join(format!("rocp-sync-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("f"), b"x").unwrap();
+        sync_file(&d.join("f")).unwrap();
+        sync_dir(&d).unwrap();
+        assert!(sync_file(&d.join("missing")).unwrap_err().to_string().contains("missing"));
+        let _ = std::fs::remove_dir_all(&d);
+    }
+}
