@@ -98,6 +98,19 @@ fn kill_task(mut child: std::process::Child, run: &Path) {
     }
 }
 
+/// A planned sweep of one task, SAC on pendulum, seed 0, 400 steps (tiny networks): its
+/// folder, that as a string, and the task's run folder.
+fn one_sac_task(name: &str) -> (PathBuf, String, PathBuf) {
+    let d = tmp(name);
+    let ds = d.display().to_string();
+    let mut plan =
+        vec!["sweep", "--algos", "sac", "--envs", "pendulum", "--seeds", "0", "--steps", "400", "--out", &ds];
+    plan.extend_from_slice(TINY);
+    ok(&plan);
+    let run = d.join("pendulum/sac/seed-0");
+    (d, ds, run)
+}
+
 /// Set task `id`'s own overrides in DIR/sweep.toml (what a user may edit).
 fn set_task_overrides(dir: &Path, id: usize, sets: &[&str]) {
     let path = dir.join("sweep.toml");
@@ -338,13 +351,7 @@ fn run_local_and_status_in_every_state() {
 
 #[test]
 fn a_task_killed_before_its_first_checkpoint_starts_over() {
-    let d = tmp("early-kill");
-    let ds = d.display().to_string();
-    let mut plan =
-        vec!["sweep", "--algos", "sac", "--envs", "pendulum", "--seeds", "0", "--steps", "400", "--out", &ds];
-    plan.extend_from_slice(TINY);
-    ok(&plan);
-    let run = d.join("pendulum/sac/seed-0");
+    let (d, ds, run) = one_sac_task("early-kill");
     // held at step 50, in the warm-up, long before the first checkpoint (200); then SIGKILL
     // to the runner and its training process, as a node failure or an out-of-memory kill
     let mut child = start_task(&ds, 0, 50);
@@ -372,13 +379,7 @@ fn a_task_killed_before_its_first_checkpoint_starts_over() {
 
 #[test]
 fn a_run_trained_outside_the_sweep_shows_running_and_is_left_to_its_process() {
-    let d = tmp("outside");
-    let ds = d.display().to_string();
-    let mut plan =
-        vec!["sweep", "--algos", "sac", "--envs", "pendulum", "--seeds", "0", "--steps", "400", "--out", &ds];
-    plan.extend_from_slice(TINY);
-    ok(&plan);
-    let run = d.join("pendulum/sac/seed-0");
+    let (d, ds, run) = one_sac_task("outside");
     let wait_held = |child: &mut std::process::Child, step: u64| {
         let deadline = Instant::now() + Duration::from_secs(120);
         while std::fs::read_to_string(run.join("held")).ok().as_deref() != Some(&step.to_string()) {
