@@ -269,8 +269,14 @@ fn rsac_share_trains_its_summarizer_with_the_critic_losses_only_on<B: Backend>(b
     let batch = episodes(&mut rng, t, 3, od, ad, 0.0);
     for (id, role, actor_reaches) in [("rsac-share", "summarizer", false), ("rsac", "actor_summarizer", true)] {
         let seed = rng.next_u64();
-        let mut full = Agent::new(be, small(id), od, ad, t, 2, seed);
-        let mut critic_only = Agent::new(be, small(id), od, ad, t, 2, seed);
+        // A head 8 units wide can start with every unit of its last hidden layer dead on these
+        // few rows, and then no gradient reaches anything below it (rare: CI drew such a seed,
+        // ROCP_TEST_SEED=1798125202961957812). 32 units make that four times as unlikely in
+        // the exponent.
+        let mut config = small(id);
+        config.mlp_hidden = vec![32, 32];
+        let mut full = Agent::new(be, config.clone(), od, ad, t, 2, seed);
+        let mut critic_only = Agent::new(be, config, od, ad, t, 2, seed);
         full.update_with(be, &batch, true).unwrap();
         critic_only.update_with(be, &batch, false).unwrap();
         let (f, c) = (summarizer_values(be, &full, role), summarizer_values(be, &critic_only, role));
