@@ -38,6 +38,20 @@ pub fn sync_file(path: &Path) -> Result<()> {
     unsupported_is_ok(r).with_context(|| format!("syncing {} to disk", path.display()))
 }
 
+/// A file's FNV-1a hash, with the file made durable on the way: one open for both.
+pub fn hash_and_sync(path: &Path) -> Result<u64> {
+    use std::io::Read;
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    let mut bytes = Vec::new();
+    f.read_to_end(&mut bytes).with_context(|| format!("reading {}", path.display()))?;
+    unsupported_is_ok(f.sync_all()).with_context(|| format!("syncing {} to disk", path.display()))?;
+    Ok(fnv1a(&bytes))
+}
+
 /// Make a folder's entries durable (fsync of the folder: the files created or renamed in it).
 /// Windows has no such call, and its file system journals renames itself.
 pub fn sync_dir(path: &Path) -> Result<()> {
@@ -177,6 +191,8 @@ mod tests {
         sync_file(&d.join("f")).unwrap();
         sync_dir(&d).unwrap();
         assert!(sync_file(&d.join("missing")).unwrap_err().to_string().contains("missing"));
+        assert_eq!(hash_and_sync(&d.join("f")).unwrap(), fnv1a(b"x"));
+        assert!(hash_and_sync(&d.join("missing")).unwrap_err().to_string().contains("missing"));
         let _ = std::fs::remove_dir_all(&d);
     }
 }

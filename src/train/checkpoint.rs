@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::store::{fnv1a, sync_dir, sync_file};
+use crate::store::{fnv1a, hash_and_sync, sync_dir, sync_file};
 
 #[derive(Serialize, Deserialize)]
 struct Manifest {
@@ -42,9 +42,7 @@ pub fn commit(run_dir: &Path, tmp: &Path, step: u64) -> Result<PathBuf> {
     for e in std::fs::read_dir(tmp).with_context(|| format!("reading {}", tmp.display()))? {
         let p = e?.path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
-        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-        sync_file(&p)?;
-        files.insert(name, format!("{:016x}", fnv1a(&bytes)));
+        files.insert(name, format!("{:016x}", hash_and_sync(&p)?));
     }
     let manifest = tmp.join("manifest.json");
     std::fs::write(&manifest, serde_json::to_string_pretty(&Manifest { step, files })?)
