@@ -15,9 +15,16 @@ use rocp_gpu::backend::{Backend, TensorView};
 const W: usize = stat::WIDTH;
 
 /// Run `$f(backend, $c)` on the f64 and f32 CPU backends and the GPU; compare every output
-/// with the reference `$want` (relative error `$tol`; NaN must match NaN).
+/// with the reference `$want` (norm-wise relative error `$tol`; NaN must match NaN). With
+/// `unit` first, values below 1 count as 1 (`assert_close_unit`): for outputs of order one.
 macro_rules! against {
-    ($what:expr, $tol:expr, $want:expr, $gpu:expr, $f:ident, $c:expr) => {{
+    (unit $what:expr, $tol:expr, $want:expr, $gpu:expr, $f:ident, $c:expr) => {
+        against!(@with assert_close_unit, $what, $tol, $want, $gpu, $f, $c)
+    };
+    ($what:expr, $tol:expr, $want:expr, $gpu:expr, $f:ident, $c:expr) => {
+        against!(@with assert_close, $what, $tol, $want, $gpu, $f, $c)
+    };
+    (@with $check:ident, $what:expr, $tol:expr, $want:expr, $gpu:expr, $f:ident, $c:expr) => {{
         let want: &Vec<Vec<f64>> = &$want;
         let mut runs: Vec<(String, Vec<Vec<f64>>)> = vec![
             ("cpu f64".into(), $f(&CpuBackend::<f64>::new(), $c)),
@@ -27,7 +34,7 @@ macro_rules! against {
         for (name, got) in runs {
             assert_eq!(got.len(), want.len());
             for (i, (g, w)) in got.iter().zip(want).enumerate() {
-                assert_close(&format!("{} [{name}, output {i}]", $what), g, w, $tol);
+                $check(&format!("{} [{name}, output {i}]", $what), g, w, $tol);
             }
         }
     }};
@@ -145,8 +152,8 @@ fn td_random(rng: &mut Rng, seeds: usize, critics: usize, rows: usize, soft: boo
     let n = seeds * rows;
     Td {
         sh,
-        q_next: rng.vec(seeds * critics * rows).iter().map(|x| 10.0 * x).collect(),
-        logp: soft.then(|| rng.vec(n).iter().map(|x| 3.0 * x).collect()),
+        q_next: rng.scaled(seeds * critics * rows, 10.0),
+        logp: soft.then(|| rng.scaled(n, 3.0)),
         log_alpha: rng.vec(seeds),
         rew: rng.vec(n),
         done: (0..n).map(|_| (rng.below(4) == 0) as u8 as f64).collect(),
@@ -161,7 +168,7 @@ fn td_target_matches_reference() {
     for (seeds, critics, rows, soft) in [(3, 2, 37, true), (2, 1, 300, false), (1, 2, 1, false), (4, 2, 300, true)] {
         let c = td_random(&mut rng, seeds, critics, rows, soft);
         let what = format!("td_target {seeds}x{critics}x{rows} soft {soft}");
-        against!(what, 2e-6, vec![td_reference(&c)], gpu, td_case, &c);
+        against!(unit what, 2e-6, vec![td_reference(&c)], gpu, td_case, &c);
     }
 }
 
@@ -211,8 +218,8 @@ fn squash_matches_reference() {
         let head: Vec<f64> = (0..n * 2 * act)
             .map(|i| if (i / act) % 2 == 1 { rng.uniform(-25.0, 5.0) as f32 as f64 } else { 2.0 * rng.vec(1)[0] })
             .collect();
-        let c = Sq { sh, head, eps: rng.vec(n * act).iter().map(|x| 2.0 * x).collect() };
-        against!(format!("squash {seeds}x{rows}x{act}"), 2e-5, squash_reference(&c), gpu, squash_case, &c);
+        let c = Sq { sh, head, eps: rng.scaled(n * act, 2.0) };
+        against!(unit format!("squash {seeds}x{rows}x{act}"), 2e-5, squash_reference(&c), gpu, squash_case, &c);
     }
 }
 
@@ -227,12 +234,12 @@ fn smooth_action_matches_reference() {
     let gpu = test_gpu();
     let mut rng = Rng::fresh("smooth_action");
     for n in [1usize, 101, 3000] {
-        let mu: Vec<f64> = rng.vec(n).iter().map(|x| 1.2 * x).collect();
-        let eps: Vec<f64> = rng.vec(n).iter().map(|x| 3.0 * x).collect();
+        let mu: Vec<f64> = rng.scaled(n, 1.2);
+        let eps: Vec<f64> = rng.scaled(n, 3.0);
         let want: Vec<f64> =
             mu.iter().zip(&eps).map(|(m, e)| (m + (0.7 * e).clamp(-0.5, 0.5)).clamp(-1.0, 1.0)).collect();
         let c = (mu, eps);
-        against!(format!("smooth_action n={n}"), 1e-6, vec![want], gpu, smooth_case, &c);
+        against!(unit format!("smooth_action n={n}"), 1e-6, vec![want], gpu, smooth_case, &c);
     }
 }
 
@@ -256,7 +263,7 @@ fn loss_random(rng: &mut Rng, seeds: usize, critics: usize, rows: usize, soft: b
         sh,
         q: rng.vec(seeds * critics * rows).iter().map(|x| 5.0 * x - 20.0).collect(),
         y: rng.vec(seeds * rows).iter().map(|x| 5.0 * x - 20.0).collect(),
-        logp: soft.then(|| rng.vec(seeds * rows).iter().map(|x| 2.0 * x).collect()),
+        logp: soft.then(|| rng.scaled(seeds * rows, 2.0)),
         log_alpha: rng.vec(seeds),
         w: weights(rng, seeds, rows, seeds > 1),
         stats: prior_stats(rng, seeds, false),
@@ -447,7 +454,7 @@ fn actor_grad_matches_reference() {
             let head: Vec<f64> = (0..n * 2 * act)
                 .map(|i| if (i / act) % 2 == 1 { rng.uniform(-24.0, 4.0) as f32 as f64 } else { rng.vec(1)[0] })
                 .collect();
-            (head, rng.vec(n * act), rng.vec(n * act).iter().map(|x| 0.99 * x).collect())
+            (head, rng.vec(n * act), rng.scaled(n * act, 0.99))
         });
         let c = Grad {
             sh,
@@ -513,7 +520,7 @@ fn alpha_step_matches_reference() {
         let opt: Vec<f64> = (0..seeds).flat_map(|_| [0.1 * rng.vec(1)[0], 0.01, rng.below(6) as f64]).collect();
         let c = Alpha {
             sh: LossShape { seeds, critics: 2, rows, act: 2 },
-            logp: rng.vec(seeds * rows).iter().map(|x| 3.0 * x).collect(),
+            logp: rng.scaled(seeds * rows, 3.0),
             w: weights(&mut rng, seeds, rows, seeds > 1),
             log_alpha: rng.vec(seeds),
             opt,
@@ -553,7 +560,7 @@ fn randn_streams_give_each_seed_its_own_stream() {
         let want = streams_case(&CpuBackend::<f64>::new(), &c);
         let flat: Vec<f64> = want[1..].concat();
         assert_eq!(want[0], flat, "rows are the seeds' streams");
-        against!(format!("randn_streams {seeds}x{len}"), 2e-5, want, gpu, streams_case, &c);
+        against!(unit format!("randn_streams {seeds}x{len}"), 2e-5, want, gpu, streams_case, &c);
     }
 }
 

@@ -71,6 +71,10 @@ impl Rng {
     pub fn vec(&mut self, n: usize) -> Vec<f64> {
         (0..n).map(|_| self.uniform(-1.0, 1.0) as f32 as f64).collect()
     }
+    /// Uniform in [-scale, scale), rounded to f32 like `vec`.
+    pub fn scaled(&mut self, n: usize, scale: f64) -> Vec<f64> {
+        (0..n).map(|_| (scale * self.uniform(-1.0, 1.0)) as f32 as f64).collect()
+    }
     pub fn below(&mut self, n: usize) -> usize {
         (self.next_u64() % n as u64) as usize
     }
@@ -96,6 +100,12 @@ pub fn down<B: Backend>(be: &B, t: &B::Tensor) -> Vec<f64> {
 /// Relative Frobenius error `‖got − want‖ / max(‖want‖, tiny)`; any NaN where the reference has
 /// none (or a missing NaN where it has one) is infinite error.
 pub fn rel_err(got: &[f64], want: &[f64]) -> f64 {
+    rel_err_floored(got, want, 0.0)
+}
+
+/// `rel_err` with `‖want‖²` counted as at least `floor²` per element: `‖got − want‖ /
+/// max(‖want‖, floor·√n)`.
+pub fn rel_err_floored(got: &[f64], want: &[f64], floor: f64) -> f64 {
     assert_eq!(got.len(), want.len(), "length mismatch");
     let (mut num, mut den) = (0.0f64, 0.0f64);
     for (&g, &w) in got.iter().zip(want) {
@@ -114,6 +124,7 @@ pub fn rel_err(got: &[f64], want: &[f64]) -> f64 {
         num += (g - w) * (g - w);
         den += w * w;
     }
+    den = den.max(floor * floor * got.len() as f64);
     num.sqrt() / den.sqrt().max(1e-30)
 }
 
@@ -123,6 +134,22 @@ pub fn assert_close(what: &str, got: &[f64], want: &[f64], tol: f64) {
     assert!(
         e <= tol,
         "{what}: relative error {e:.3e} > {tol:.1e} (first values got {:?}, want {:?})",
+        &got[..got.len().min(4)],
+        &want[..want.len().min(4)]
+    );
+}
+
+/// `assert_close` for outputs of order one: the norm of the error within `tol · max(‖want‖,
+/// √n)`, as if every value below 1 were 1. A case of one or a few elements near 0 (a normal
+/// draw, a clipped or cancelling sum) would otherwise measure f32's rounding of order-one terms
+/// against a tiny value, and a GPU's `cos` may err by 2^-11 absolute (Vulkan's bound; lavapipe
+/// was seen at 3e-5), which only the norm over many draws keeps small.
+#[track_caller]
+pub fn assert_close_unit(what: &str, got: &[f64], want: &[f64], tol: f64) {
+    let e = rel_err_floored(got, want, 1.0);
+    assert!(
+        e <= tol,
+        "{what}: error {e:.3e} of max(norm, sqrt(n)) > {tol:.1e} (first values got {:?}, want {:?})",
         &got[..got.len().min(4)],
         &want[..want.len().min(4)]
     );
