@@ -281,14 +281,23 @@ fn train(
     for d in &dirs {
         rocp_gpu::train::checkpoint::ensure_no_run(d)?;
     }
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let progress = progress();
     install_stop_handlers()?;
     let outcomes = on_device(
         &cfg.device,
-        |be| rocp_gpu::train::train_seeds(be, &cfg, &seeds, Some(dirs.clone()), tty),
-        |be| rocp_gpu::train::train_seeds(be, &cfg, &seeds, Some(dirs.clone()), tty),
+        |be| rocp_gpu::train::train_seeds(be, &cfg, &seeds, Some(dirs.clone()), progress),
+        |be| rocp_gpu::train::train_seeds(be, &cfg, &seeds, Some(dirs.clone()), progress),
     )?;
     Ok(report(&cfg, &outcomes))
+}
+
+/// A live bar in a terminal, a line per evaluation in a log.
+fn progress() -> rocp_gpu::train::Progress {
+    if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        rocp_gpu::train::Progress::Bar
+    } else {
+        rocp_gpu::train::Progress::Lines
+    }
 }
 
 /// SIGINT/SIGTERM set the training loop's stop flag; a second one exits at once (status 1).
@@ -332,11 +341,14 @@ fn resume(dir: &std::path::Path, device: Option<String>) -> anyhow::Result<ExitC
     let run =
         if dir.join("config.toml").exists() { dir.to_path_buf() } else { seed_folder().unwrap_or(dir.to_path_buf()) };
     let cfg = rocp_gpu::train::Config::of_run(&run)?;
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let progress = progress();
     let dev = device.unwrap_or(cfg.device.clone());
     install_stop_handlers()?;
-    let outcomes =
-        on_device(&dev, |be| rocp_gpu::train::resume(be, dir, tty), |be| rocp_gpu::train::resume(be, dir, tty))?;
+    let outcomes = on_device(
+        &dev,
+        |be| rocp_gpu::train::resume(be, dir, progress),
+        |be| rocp_gpu::train::resume(be, dir, progress),
+    )?;
     Ok(report(&cfg, &outcomes))
 }
 

@@ -2,7 +2,7 @@
 //! recording reads back with the returns, the done flags and the summarizer states.
 
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::train::{eval::eval_checkpoint, train, Config};
+use rocp_gpu::train::{eval::eval_checkpoint, train, Config, Progress};
 
 #[test]
 fn eval_record_round_trip() {
@@ -23,7 +23,7 @@ fn eval_record_round_trip() {
     .collect();
     let cfg = Config::resolve(Some("rsac"), Some("watermaze"), None, &sets).unwrap();
     let be = CpuBackend::<f32>::new();
-    train(&be, &cfg, Some(&dir), false).unwrap();
+    train(&be, &cfg, Some(&dir), Progress::Quiet).unwrap();
     let rec = dir.join("eval.mcap");
     let r = eval_checkpoint(&be, &dir, 3, 7, Some(&rec)).unwrap();
     assert_eq!(r.returns.len(), 3);
@@ -99,7 +99,7 @@ fn eval_reports_push_r_bump_cases_and_successes() {
     .collect();
     let cfg = Config::resolve(Some("rtd3"), Some("push-r-bump"), None, &sets).unwrap();
     let be = CpuBackend::<f32>::new();
-    train(&be, &cfg, Some(&dir), false).unwrap();
+    train(&be, &cfg, Some(&dir), Progress::Quiet).unwrap();
     let rec = dir.join("eval.mcap");
     let r = eval_checkpoint(&be, &dir, 12, 0, Some(&rec)).unwrap();
     // each episode's case and success are the recording's

@@ -2,7 +2,7 @@
 //! own records; a run killed with SIGKILL keeps a readable file up to its last flush; CSV export.
 
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::train::{train, Config};
+use rocp_gpu::train::{train, Config, Progress};
 
 fn tiny(steps: u64) -> Config {
     let sets: Vec<String> = [
@@ -25,7 +25,7 @@ fn tmp(name: &str) -> std::path::PathBuf {
 #[test]
 fn mcap_round_trip_field_by_field() {
     let dir = tmp("roundtrip");
-    let out = train(&CpuBackend::<f32>::new(), &tiny(600), Some(&dir), false).unwrap();
+    let out = train(&CpuBackend::<f32>::new(), &tiny(600), Some(&dir), Progress::Quiet).unwrap();
     let path = dir.join("metrics.mcap");
     let (msgs, complete) = rocp_gpu::metrics::read(&path).unwrap();
     assert!(complete);

@@ -10,7 +10,7 @@ use std::sync::OnceLock;
 use rocp_gpu::backend::cpu::CpuBackend;
 use rocp_gpu::metrics;
 use rocp_gpu::report::{self, pca::Pca, recording, Options};
-use rocp_gpu::train::{eval::eval_checkpoint, train, Config};
+use rocp_gpu::train::{eval::eval_checkpoint, train, Config, Progress};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("rocp-report-{name}-{}", std::process::id()));
@@ -41,7 +41,7 @@ fn run_with(root: &Path, algo: &str, env: &str, seed: u64, steps: u64, every: u6
     sets.extend(extra.iter().map(|s| s.to_string()));
     let cfg = Config::resolve(Some(algo), Some(env), None, &sets).unwrap();
     let dir = root.join(env).join(algo).join(format!("seed-{seed}"));
-    train(&CpuBackend::<f32>::new(), &cfg, Some(&dir), false).unwrap();
+    train(&CpuBackend::<f32>::new(), &cfg, Some(&dir), Progress::Quiet).unwrap();
     dir
 }
 

@@ -219,6 +219,10 @@ fn a_diverging_seed_stops_while_the_others_finish() {
     assert!(err.contains("last good checkpoint") && err.contains("step-0000000500"), "{err}");
     assert!(err.contains("1 of 3 seeds diverged: 1"), "{err}");
     assert!(out.contains("seed 1: FAILED"), "{out}");
+    // stderr is a pipe here, as in a log: a line per evaluation of each seed (every 150 steps
+    // and at the end; seed 1's last is at 600, before its poisoned update)
+    let evals = |s: u64| err.lines().filter(|l| l.starts_with(&format!("seed {s:<3} step"))).count();
+    assert_eq!((evals(0), evals(1), evals(2)), (7, 4, 7), "{err}");
     for s in [0, 2] {
         let (_, at) = rocp_gpu::train::checkpoint::latest_valid(&d.join(format!("seed-{s}"))).unwrap();
         assert_eq!(at, 1000, "seed {s} finishes");

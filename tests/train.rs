@@ -5,7 +5,7 @@
 mod common;
 
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::train::{train, Config};
+use rocp_gpu::train::{train, Config, Progress};
 
 fn cfg(algo: &str, env: &str, sets: &[&str]) -> Config {
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
@@ -78,7 +78,7 @@ fn bad_configs_are_clear_errors() {
 
 /// Best evaluation mean of a run.
 fn best(c: &Config) -> f64 {
-    let out = train(&CpuBackend::<f32>::new(), c, None, false).unwrap();
+    let out = train(&CpuBackend::<f32>::new(), c, None, Progress::Quiet).unwrap();
     out.records.iter().map(|r| r.eval_return_mean).fold(f64::NEG_INFINITY, f64::max)
 }
 
@@ -130,7 +130,7 @@ fn rsac_with_a_small_lstm_learns_reacher_pomdp() {
         "reacher-pomdp",
         &["steps=15000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
     );
-    let out = train(&CpuBackend::<f32>::new(), &c, None, false).unwrap();
+    let out = train(&CpuBackend::<f32>::new(), &c, None, Progress::Quiet).unwrap();
     let last: Vec<f64> = out.records.iter().rev().take(3).map(|r| r.eval_return_mean).collect();
     let mean = last.iter().sum::<f64>() / 3.0;
     assert!(mean >= -9.0, "RSAC on reacher-pomdp: last three evaluations {last:?}, mean {mean} (random: about -12)");
@@ -163,7 +163,7 @@ fn every_agent_and_cell_runs_end_to_end() {
         }
         let c = cfg(algo, env, &sets);
         let out_dir = dir.join(format!("{algo}-{env}"));
-        let out = train(&CpuBackend::<f32>::new(), &c, Some(&out_dir), false)
+        let out = train(&CpuBackend::<f32>::new(), &c, Some(&out_dir), Progress::Quiet)
             .unwrap_or_else(|e| panic!("{algo} on {env}: {e}"));
         assert_eq!(out.records.len(), 2, "{algo} on {env}");
         let last = out.records.last().unwrap();
@@ -200,7 +200,7 @@ fn short_rsac_run_on_the_software_adapter() {
                 &format!("acting_device=\"{acting}\""),
             ],
         );
-        let out = train(&gpu, &c, None, false).unwrap();
+        let out = train(&gpu, &c, None, Progress::Quiet).unwrap();
         let last = out.records.last().unwrap();
         assert_eq!((last.step, last.updates), (260, 60), "acting {acting}");
         assert!(last.qf1_loss.unwrap().is_finite() && last.alpha.unwrap() > 0.0, "acting {acting}");
@@ -211,7 +211,7 @@ fn short_rsac_run_on_the_software_adapter() {
 fn divergence_stops_with_a_message() {
     let c =
         cfg("sac", "pendulum", &["steps=3000", "warmup_steps=100", "lr=1e12", "mlp_hidden=[16,16]", "eval_every=500"]);
-    let e = match train(&CpuBackend::<f32>::new(), &c, None, false) {
+    let e = match train(&CpuBackend::<f32>::new(), &c, None, Progress::Quiet) {
         Ok(_) => panic!("lr = 1e12 should diverge"),
         Err(e) => e.to_string(),
     };

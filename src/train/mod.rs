@@ -591,10 +591,22 @@ impl<B: Backend> SeedRun<B> {
     }
 }
 
+/// What a run prints on stderr while it trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Progress {
+    /// Nothing (tests, library use).
+    Quiet,
+    /// A line per evaluation: for logs (Slurm's output file, a sweep task's log, `nohup`).
+    Lines,
+    /// A live bar with the latest evaluations in its message, and a line per evaluation above
+    /// it: for a terminal.
+    Bar,
+}
+
 /// Train with `cfg` on backend `be`. With `out`, the resolved config (`config.toml`), the
-/// metrics (`metrics.mcap`) and checkpoints are written there. `progress` shows a live bar. A
-/// divergence is an error (the last checkpoint stays).
-pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: bool) -> Result<Outcome> {
+/// metrics (`metrics.mcap`) and checkpoints are written there. A divergence is an error (the
+/// last checkpoint stays).
+pub fn train<B: Backend>(be: &B, cfg: &Config, out: Option<&Path>, progress: Progress) -> Result<Outcome> {
     let mut v = train_seeds(be, cfg, &[cfg.seed], out.map(|o| vec![o.to_path_buf()]), progress)?;
     one_seed(v.remove(0))
 }
@@ -616,7 +628,7 @@ pub fn train_seeds<B: Backend>(
     cfg: &Config,
     seeds: &[u64],
     dirs: Option<Vec<PathBuf>>,
-    progress: bool,
+    progress: Progress,
 ) -> Result<Vec<Outcome>> {
     check_seeds(seeds)?;
     let cfgs: Vec<Config> = seeds.iter().map(|&s| Config { seed: s, seeds: None, ..cfg.clone() }).collect();
@@ -681,7 +693,7 @@ fn lock_runs(dirs: &[PathBuf]) -> Result<Vec<std::fs::File>> {
 /// A seed folder of a batched run resumes all of its seeds together; so does the folder that
 /// holds them. Metrics logged after that checkpoint (by a killed process) are dropped and
 /// logged again.
-pub fn resume<B: Backend>(be: &B, run_dir: &Path, progress: bool) -> Result<Vec<Outcome>> {
+pub fn resume<B: Backend>(be: &B, run_dir: &Path, progress: Progress) -> Result<Vec<Outcome>> {
     let mut groups: Vec<Vec<PathBuf>> = Vec::new();
     if run_dir.join("config.toml").exists() {
         groups.push(batch_members(run_dir));
@@ -711,7 +723,7 @@ pub fn resume<B: Backend>(be: &B, run_dir: &Path, progress: bool) -> Result<Vec<
 
 /// Resume seed folders trained together: each from its checkpoint at the newest step that all
 /// of them have (diverged seeds, marked by `failed.txt`, stay stopped).
-fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: bool) -> Result<Vec<Outcome>> {
+fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: Progress) -> Result<Vec<Outcome>> {
     let mut cfgs = Vec::new();
     let mut live_dirs = Vec::new();
     let mut failed = Vec::new();
@@ -800,15 +812,15 @@ fn run<B: Backend>(
     be: &B,
     learners: &mut Learners<B>,
     runs: &mut [SeedRun<B>],
-    progress: bool,
+    progress: Progress,
 ) -> Result<Vec<Outcome>> {
     let cfg = runs[0].cfg.clone();
     let spec = *runs[0].env.spec();
     let recurrent = learners.cfg().recurrent();
     let mut step = runs[0].ls.step;
     let start = Instant::now() - std::time::Duration::from_secs_f64(runs[0].ls.wall_s);
-    let bar = progress_bar(progress, cfg.steps, step);
-    if progress {
+    let bar = progress_bar(progress == Progress::Bar, cfg.steps, step);
+    if progress != Progress::Quiet {
         eprintln!("acting on: {}", runs[0].policy.describe(be));
         if runs.len() > 1 {
             eprintln!("seeds: {} ({})", runs.len(), learners.describe());
@@ -876,8 +888,10 @@ fn run<B: Backend>(
                 }
                 let (agent, i) = learners.seed_mut(s);
                 let rec = r.evaluate_and_log(be, agent, i, stats, wall)?;
-                if progress {
-                    bar.println(format_record(&rec, several.then_some(r.cfg.seed)));
+                match progress {
+                    Progress::Bar => bar.println(format_record(&rec, several.then_some(r.cfg.seed))),
+                    Progress::Lines => eprintln!("{}", format_record(&rec, several.then_some(r.cfg.seed))),
+                    Progress::Quiet => {}
                 }
             }
             bar.set_message(eval_message(runs));
