@@ -5,7 +5,7 @@
 mod common;
 
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::train::{train, Config, Progress};
+use rocp_gpu::train::{eval::eval_checkpoint, train, Config, Progress};
 
 fn cfg(algo: &str, env: &str, sets: &[&str]) -> Config {
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
@@ -104,10 +104,11 @@ fn rsac_with_a_small_lstm_beats_random_on_pendulum_p() {
     // -1250 (envs/tests/controllers.rs), this config's untrained actor -1330, and single
     // 5-episode evaluations of a still-random actor reach -1030. Measured best evaluations of
     // exactly this config (LSTM 1x32, MLPs 64x64, CPU backend, 2026-12-16 code with the update
-    // on the device and its Philox noise; results/ci/pendulum-p/rsac, seeds 0-3 batched):
-    // by 15k steps -925, -484, -930, -634; by 20k -634, -479, -526, -585. The
-    // small networks learn this task slowly and unevenly (seed 0 by 15k is still at -925), so
-    // the test runs 20k steps; the bar, -800, is clear of random and of every seed's best.
+    // on the device and its Philox noise; results/ci/pendulum-p/rsac, seeds 0-3 batched, and
+    // seeds 4-7 with the code of 2026-12-24): by 15k steps -925, -484, -930, -634, -990, -401,
+    // -736, -476; by 20k -634, -479, -526, -585, -688, -397, -645, -440. The small networks
+    // learn this task slowly and unevenly (seeds 0, 2 and 4 by 15k are still at -925 to -990), so the
+    // test runs 20k steps; the bar, -800, is clear of random and of every seed's best.
     let c = cfg(
         "rsac",
         "pendulum-p",
@@ -119,21 +120,31 @@ fn rsac_with_a_small_lstm_beats_random_on_pendulum_p() {
 
 #[test]
 fn rsac_with_a_small_lstm_learns_reacher_pomdp() {
-    // The goal shows only in the first observation: the summarizer must remember it. Single
-    // 5-episode evaluations are noisy (a random actor's range about -15 to -7), so the bar is on
-    // the mean of the last three evaluations. Measured with this config (LSTM 1x32, MLPs 64x64,
-    // CPU backend, 2026-12-16 code, seeds 0-3; RESULTS.md): first three evaluations (a still
-    // random actor) -12.4 / -11.1 / -12.8 / -11.4, last three (13k-15k steps) -8.4 / -8.1 /
-    // -8.1 / -8.3. So the bar, -9.0 over the last three, is clear of random and of the spread.
+    // The goal shows only in the first observation: the summarizer must remember it. Random
+    // actions score about -12, an actor that does nothing about -10, and this config's actor
+    // -11.1 over its first three evaluations (mean of 12 seeds). Training-time evaluations (5 episodes)
+    // are too noisy to judge one seed by: at 15k steps the mean of the last three was below
+    // -9.0 for 3 seeds of 12, and at 30k for 2 (RESULTS.md). So the test trains 30k steps and
+    // evaluates the final actor on 50 episodes. Measured with exactly this config (LSTM 1x32,
+    // MLPs 64x64, CPU backend, code of 2026-12-24, seeds 0-11; results/ci/reacher-pomdp/rsac):
+    // -7.31 to -8.71, mean -8.02, standard deviation 0.42 over the seeds. The bar, -9.3, is 3
+    // standard deviations below that mean and 1.8 above the untrained actor.
+    let dir = std::env::temp_dir().join(format!("rocp-reacher-ci-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
     let c = cfg(
         "rsac",
         "reacher-pomdp",
-        &["steps=15000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
+        &["steps=30000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
     );
-    let out = train(&CpuBackend::<f32>::new(), &c, None, Progress::Quiet).unwrap();
-    let last: Vec<f64> = out.records.iter().rev().take(3).map(|r| r.eval_return_mean).collect();
-    let mean = last.iter().sum::<f64>() / 3.0;
-    assert!(mean >= -9.0, "RSAC on reacher-pomdp: last three evaluations {last:?}, mean {mean} (random: about -12)");
+    let be = CpuBackend::<f32>::new();
+    train(&be, &c, Some(&dir), Progress::Quiet).unwrap();
+    let r = eval_checkpoint(&be, &dir, 50, 0, None).unwrap();
+    let mean = r.returns.iter().sum::<f64>() / r.returns.len() as f64;
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(
+        mean >= -9.3,
+        "RSAC on reacher-pomdp: the final actor's mean return over 50 episodes is {mean} (doing nothing: about -10)"
+    );
 }
 
 #[test]
