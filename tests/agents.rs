@@ -270,9 +270,9 @@ fn rsac_share_trains_its_summarizer_with_the_critic_losses_only_on<B: Backend>(b
     for (id, role, actor_reaches) in [("rsac-share", "summarizer", false), ("rsac", "actor_summarizer", true)] {
         let seed = rng.next_u64();
         // A head 8 units wide can start with every unit of its last hidden layer dead on these
-        // few rows, and then no gradient reaches anything below it (rare: CI drew such a seed,
-        // ROCP_TEST_SEED=1798125202961957812). 32 units make that four times as unlikely in
-        // the exponent.
+        // few rows, and then no gradient reaches anything below it (rare, but CI drew such a
+        // seed: ROCP_TEST_SEED=1798125202961957812). All 32 of a wider layer dead at once is
+        // far less likely; that seed and 300 fresh ones pass.
         let mut config = small(id);
         config.mlp_hidden = vec![32, 32];
         let mut full = Agent::new(be, config.clone(), od, ad, t, 2, seed);
