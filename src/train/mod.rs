@@ -888,9 +888,10 @@ fn run<B: Backend>(
                 }
                 let (agent, i) = learners.seed_mut(s);
                 let rec = r.evaluate_and_log(be, agent, i, stats, wall)?;
+                let line = || format_record(&rec, several.then_some(r.cfg.seed));
                 match progress {
-                    Progress::Bar => bar.println(format_record(&rec, several.then_some(r.cfg.seed))),
-                    Progress::Lines => eprintln!("{}", format_record(&rec, several.then_some(r.cfg.seed))),
+                    Progress::Bar => bar.println(line()),
+                    Progress::Lines => eprintln!("{}", line()),
                     Progress::Quiet => {}
                 }
             }
