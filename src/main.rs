@@ -67,6 +67,10 @@ enum Command {
         /// write every step to this MCAP file (format: src/train/eval.rs)
         #[arg(long)]
         record: Option<std::path::PathBuf>,
+        /// keep every episode's return, length and success in RUN_DIR/final-eval.json, which
+        /// `report` tabulates ("The final actor"); e.g. --episodes 100 --save once a run is done
+        #[arg(long)]
+        save: bool,
         #[arg(long, default_value = "auto")]
         device: String,
     },
@@ -450,8 +454,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 println!("{}", p.display());
             }
         }
-        Command::Eval { checkpoint, episodes, seed, record, device } => {
-            let f = |r: rocp_gpu::train::eval::EvalSummary| {
+        Command::Eval { checkpoint, episodes, seed, record, save, device } => {
+            let f = |r: &rocp_gpu::train::eval::EvalSummary| {
                 let n = r.returns.len().max(1) as f64;
                 for (i, (ret, len)) in r.returns.iter().zip(&r.lengths).enumerate() {
                     let case = r.cases[i].map(|c| format!(", case {c}")).unwrap_or_default();
@@ -471,10 +475,27 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
             };
             let rec = record.as_deref();
+            fn run<B: rocp_gpu::backend::Backend>(
+                be: &B,
+                dir: &std::path::Path,
+                episodes: usize,
+                seed: u64,
+                rec: Option<&std::path::Path>,
+                save: bool,
+                show: impl Fn(&rocp_gpu::train::eval::EvalSummary),
+            ) -> anyhow::Result<()> {
+                let r = rocp_gpu::train::eval::eval_checkpoint(be, dir, episodes, seed, rec)?;
+                show(&r);
+                if save {
+                    let p = r.to_saved(be, dir, seed)?.save(dir)?;
+                    println!("saved to {}", p.display());
+                }
+                Ok(())
+            }
             on_device(
                 &device,
-                |be| rocp_gpu::train::eval::eval_checkpoint(be, &checkpoint, episodes, seed, rec).map(f),
-                |be| rocp_gpu::train::eval::eval_checkpoint(be, &checkpoint, episodes, seed, rec).map(f),
+                |be| run(be, &checkpoint, episodes, seed, rec, save, f),
+                |be| run(be, &checkpoint, episodes, seed, rec, save, f),
             )?;
             if let Some(r) = rec {
                 println!("recorded to {}", r.display());

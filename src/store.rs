@@ -31,6 +31,13 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
     h
 }
 
+/// Write a file through a temporary name and a rename, so readers never see half of it.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
 /// Make a written file's data durable (fsync): a power cut or a node crash after this cannot
 /// leave it empty or half written. Opened for writing, as Windows needs for its flush.
 pub fn sync_file(path: &Path) -> Result<()> {

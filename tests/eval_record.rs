@@ -1,8 +1,10 @@
 //! `rocp-gpu eval --record`: a run's checkpoint is evaluated and every step recorded; the
-//! recording reads back with the returns, the done flags and the summarizer states.
+//! recording reads back with the returns, the done flags and the summarizer states. `eval
+//! --save` keeps the same episodes in the run's `final-eval.json`.
 
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::train::{eval::eval_checkpoint, train, Config, Progress};
+use rocp_gpu::train::eval::{eval_checkpoint, SavedEval, SAVED_EVAL_FILE};
+use rocp_gpu::train::{train, Config, Progress};
 
 #[test]
 fn eval_record_round_trip() {
@@ -118,5 +120,32 @@ fn eval_reports_push_r_bump_cases_and_successes() {
     assert!(by_case.windows(2).all(|w| w[0].0 < w[1].0), "{by_case:?}");
     assert_eq!(by_case.iter().map(|c| c.2).sum::<usize>(), 12);
     assert_eq!(Some(by_case.iter().map(|c| c.1).sum::<usize>()), r.successes);
+
+    // `eval --save` keeps the same episodes (same seed) in the run's final-eval.json
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rocp-gpu"))
+        .args(["eval", "--device", "cpu", "--episodes", "12", "--save", "--checkpoint"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let path = dir.join(SAVED_EVAL_FILE);
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&format!("saved to {}", path.display())));
+    let saved = SavedEval::read(&path).unwrap();
+    assert_eq!((saved.env.as_str(), saved.algo.as_str(), saved.run_seed), ("push-r-bump", "rtd3", 0));
+    assert_eq!((saved.checkpoint_step, saved.eval_seed), (300, 0));
+    assert_eq!((&saved.returns, &saved.lengths), (&r.returns, &r.lengths));
+    assert_eq!((&saved.success, &saved.cases), (&r.success, &r.cases));
+    assert_eq!((saved.successes(), saved.success_by_case()), (r.successes, by_case));
+    assert_eq!(saved, r.to_saved(&be, &dir, 0).unwrap());
+    // a file cut short or with lists of different lengths is an error naming it
+    let text = std::fs::read_to_string(&path).unwrap();
+    std::fs::write(&path, &text[..text.len() / 2]).unwrap();
+    let e = SavedEval::read(&path).unwrap_err().to_string();
+    assert!(e.contains(&path.display().to_string()) && e.contains("not an `eval --save` file"), "{e}");
+    let mut short = saved.clone();
+    short.lengths.pop();
+    short.save(&dir).unwrap();
+    let e = SavedEval::read(&path).unwrap_err().to_string();
+    assert!(e.contains("12 returns, 11 lengths"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }

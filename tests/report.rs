@@ -10,7 +10,8 @@ use std::sync::OnceLock;
 use rocp_gpu::backend::cpu::CpuBackend;
 use rocp_gpu::metrics;
 use rocp_gpu::report::{self, pca::Pca, recording, Options};
-use rocp_gpu::train::{eval::eval_checkpoint, train, Config, Progress};
+use rocp_gpu::train::eval::{eval_checkpoint, SAVED_EVAL_FILE};
+use rocp_gpu::train::{train, Config, Progress};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("rocp-report-{name}-{}", std::process::id()));
@@ -406,6 +407,113 @@ fn killed_run_and_unreadable_file_still_report() {
     let empty = tmp("empty");
     let e = report::report(&[empty.display().to_string()], &Options::new(tmp("empty-out"))).unwrap_err();
     assert!(e.to_string().contains(&empty.display().to_string()), "{e}");
+}
+
+/// Copy the directory `from` (files and subfolders) to `to`.
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let dest = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &dest);
+        } else {
+            std::fs::copy(&p, &dest).unwrap();
+        }
+    }
+}
+
+#[test]
+fn final_evaluations_are_tabulated_per_seed() {
+    let root = runs();
+    let base = tmp("final-eval");
+    let be = CpuBackend::<f32>::new();
+    // push-r-bump RSAC's two seeds, each with a saved evaluation of 6 episodes
+    let mut saved = Vec::new();
+    for seed in 0..2 {
+        let d = base.join(format!("push-r-bump/rsac/seed-{seed}"));
+        copy_dir(&root.join(format!("push-r-bump/rsac/seed-{seed}")), &d);
+        let e = eval_checkpoint(&be, &d, 6, 3, None).unwrap();
+        let s = e.to_saved(&be, &d, 3).unwrap();
+        s.save(&d).unwrap();
+        saved.push(s);
+    }
+    // RSAC on pendulum-p, whose returns are not all zero as an untrained push-r-bump's are
+    let d = base.join("pendulum-p/rsac/seed-0");
+    copy_dir(&root.join("pendulum-p/rsac/seed-0"), &d);
+    let pend = eval_checkpoint(&be, &d, 4, 3, None).unwrap().to_saved(&be, &d, 3).unwrap();
+    pend.save(&d).unwrap();
+    assert!(pend.returns.iter().all(|r| *r < 0.0) && pend.successes().is_none());
+    // RSAC-Share's seed 0 holds seed 1's file (copied in by mistake), its seed 1 a cut-off one
+    let share = base.join("push-r-bump/rsac-share");
+    for seed in 0..2 {
+        copy_dir(&root.join(format!("push-r-bump/rsac-share/seed-{seed}")), &share.join(format!("seed-{seed}")));
+    }
+    let wrong = share.join("seed-0").join(SAVED_EVAL_FILE);
+    std::fs::copy(base.join("push-r-bump/rsac/seed-1").join(SAVED_EVAL_FILE), &wrong).unwrap();
+    let cut = share.join("seed-1").join(SAVED_EVAL_FILE);
+    std::fs::write(&cut, b"{\"env\": \"push-r-bump\", \"returns\": [").unwrap();
+
+    let out = tmp("final-eval-out");
+    let r = report::report(&[base.display().to_string()], &Options::new(&out)).unwrap();
+    assert_eq!((r.runs, r.experiments), (5, 3));
+    assert_eq!(r.warnings.len(), 2, "{:?}", r.warnings);
+    assert!(r
+        .warnings
+        .iter()
+        .any(|w| w.contains(&wrong.display().to_string()) && w.contains("rsac on push-r-bump seed 1")));
+    assert!(r.warnings.iter().any(|w| w.contains(&cut.display().to_string())));
+
+    // one line per seed with a good file, the numbers of its episodes and of its training records
+    let rows = csv(&out.join("final_eval.csv"));
+    assert_eq!(rows.len(), 3, "{rows:?}");
+    let p = &rows[0];
+    assert_eq!((p["env"].as_str(), num(p, "episodes"), num(p, "return_mean")), ("pendulum-p", 4.0, pend.mean_return()));
+    assert_eq!((p["successes"].as_str(), p["success_rate"].as_str()), ("", ""));
+    let fmt = report::stats::fmt_num;
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    let m = fmt(pend.mean_return());
+    assert!(md.contains(&format!("| pendulum-p | rsac | 0 | 400 | 4 | {m} [{m}, {m}] | {m} |")), "{md}");
+    for (row, s) in rows[1..].iter().zip(&saved) {
+        assert_eq!((row["label"].as_str(), num(row, "seed")), ("rsac", s.run_seed as f64));
+        assert_eq!((num(row, "checkpoint_step"), num(row, "budget"), num(row, "episodes")), (300.0, 300.0, 6.0));
+        assert_eq!(num(row, "return_mean"), s.mean_return());
+        let max = s.returns.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(num(row, "return_max"), max);
+        let k = s.successes().unwrap();
+        assert_eq!((num(row, "successes"), num(row, "success_rate")), (k as f64, k as f64 / 6.0));
+        let metrics = base.join(format!("push-r-bump/rsac/seed-{}/metrics.mcap", s.run_seed));
+        let (msgs, _) = metrics::read(&metrics).unwrap();
+        let last = msgs.iter().rfind(|m| m.topic == "/eval").unwrap();
+        let last = (last.get("step").unwrap(), last.get("eval_return_mean").unwrap());
+        assert_eq!((num(row, "last_training_eval_step"), num(row, "last_training_eval_return")), last);
+        assert_eq!(num(row, "eval_seed"), 3.0);
+    }
+    // the experiment's row: seeds' means, their mean, success over all 12 episodes, per case
+    assert!(md.contains("# The final actor over many episodes"), "{md}");
+    let means: Vec<f64> = saved.iter().map(|s| s.mean_return()).collect();
+    let k: usize = saved.iter().map(|s| s.successes().unwrap()).sum();
+    let mut cases = BTreeMap::<i64, (usize, usize)>::new();
+    for s in &saved {
+        for (c, k, n) in s.success_by_case() {
+            let e = cases.entry(c).or_default();
+            e.0 += k;
+            e.1 += n;
+        }
+    }
+    let cases: Vec<String> = cases.iter().map(|(c, (k, n))| format!("{c}: {k}/{n}")).collect();
+    let want = format!(
+        "| push-r-bump | rsac | 0 / 1 | 300 | 6 | {} [{}, {}] | {} / {} |",
+        fmt((means[0] + means[1]) / 2.0),
+        fmt(means[0].min(means[1])),
+        fmt(means[0].max(means[1])),
+        fmt(means[0]),
+        fmt(means[1])
+    );
+    assert!(md.contains(&want), "{want} not in {md}");
+    assert!(md.contains(&format!("| {:.2} ({}) |", k as f64 / 12.0, cases.join(", "))), "{md}");
+    let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(html.contains("<h3>The final actor over many episodes</h3>") && html.contains("final_eval.csv"));
 }
 
 #[test]

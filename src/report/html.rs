@@ -3,6 +3,7 @@
 
 use std::fmt::Write;
 
+use super::final_eval::{self, FinalEvalRow};
 use super::runs::Run;
 use super::stats::{fmt_over, scores_intro, CostRow, ReturnRow, ScoreRow, SCORE_COLUMNS};
 
@@ -27,6 +28,7 @@ pub struct Page<'a> {
     pub warnings: &'a [String],
     pub returns: &'a [ReturnRow],
     pub scores: &'a [ScoreRow],
+    pub final_evals: &'a [FinalEvalRow],
     pub cost: &'a [CostRow],
     pub sections: Vec<Section>,
     pub tables: Vec<(&'a str, &'a str)>,
@@ -38,6 +40,23 @@ table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:
 th{background:#f3f3f3}figure{display:inline-block;margin:0 1em 1.5em 0;vertical-align:top}\
 figure img{max-width:760px;border:1px solid #ddd}figcaption{max-width:760px;font-size:90%}\
 .warn{color:#a02010}.note{color:#666}";
+
+/// A titled table with a note above it.
+fn table(title: &str, note: &str, columns: &[&str], rows: impl Iterator<Item = Vec<String>>) -> String {
+    let mut s = format!("<h3>{}</h3>\n<p class=\"note\">{}</p>\n<table>\n<tr>", esc(title), esc(note));
+    for c in columns {
+        let _ = write!(s, "<th>{}</th>", esc(c));
+    }
+    s += "</tr>\n";
+    for r in rows {
+        s += "<tr>";
+        for c in r {
+            let _ = write!(s, "<td>{}</td>", esc(&c));
+        }
+        s += "</tr>\n";
+    }
+    s + "</table>\n"
+}
 
 pub fn render(p: &Page) -> String {
     let mut s = String::new();
@@ -97,20 +116,12 @@ pub fn render(p: &Page) -> String {
     }
     s += "</table>\n";
     if !p.scores.is_empty() {
-        let _ =
-            write!(s, "<h3>Against full-state SAC</h3>\n<p class=\"note\">{}</p>\n<table>\n<tr>", esc(&scores_intro()));
-        for c in SCORE_COLUMNS {
-            let _ = write!(s, "<th>{}</th>", esc(c));
-        }
-        s += "</tr>\n";
-        for r in p.scores {
-            s += "<tr>";
-            for c in r.cells() {
-                let _ = write!(s, "<td>{}</td>", esc(&c));
-            }
-            s += "</tr>\n";
-        }
-        s += "</table>\n";
+        let cells = p.scores.iter().map(|r| r.cells().to_vec());
+        s += &table("Against full-state SAC", &scores_intro(), &SCORE_COLUMNS, cells);
+    }
+    if !p.final_evals.is_empty() {
+        let cells = p.final_evals.iter().map(|r| r.cells().to_vec());
+        s += &table("The final actor over many episodes", final_eval::intro(), &final_eval::COLUMNS, cells);
     }
     s += "<table>\n<tr><th>env</th><th>algorithm</th><th>ms per update</th><th>s per 1000 steps</th><th>device</th></tr>\n";
     for c in p.cost {

@@ -7,7 +7,8 @@
 //! - `success_ENV.*` (push-r-bump): success rate per seed;
 //! - `stats_ENV.*`: Q1/Q2 correlation, mean Q, α, losses: mean ± one std over seeds;
 //! - `cost.*`: ms per update and wall time per 1000 steps, with the devices;
-//! - `tables.md`, `returns.csv`, `returns_at_budgets.csv`, `cost.csv`;
+//! - `tables.md`, `returns.csv`, `returns_at_budgets.csv`, `cost.csv`, and `final_eval.csv`
+//!   with the final actors over many episodes (`eval --save`; [`final_eval`]);
 //! - `traj_*.*` from evaluation recordings (`*.mcap` in a run directory) and `memory_*.*`: the
 //!   summarizer's states of one layer along recorded episodes on their principal components;
 //! - `paper_*.*`: the same curves in the paper's own layouts (`paper.rs`);
@@ -17,6 +18,7 @@
 //! and a note on the figure says so; a file that cannot be read is skipped with a warning that
 //! names it. Every figure is written as SVG and PNG.
 
+pub mod final_eval;
 mod html;
 mod paper;
 pub mod pca;
@@ -280,12 +282,18 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
 
     // ---- trajectories and memory, from evaluation recordings
     let (traj, memory, rec_rows) = recordings(&groups, opts, &mut files, &mut warnings)?;
+    let final_evals = final_eval::rows(&groups, &mut warnings);
+    let mut tables = stats::tables_md(&rows, &scores, &cost, &rec_rows);
+    if !final_evals.is_empty() {
+        tables += &final_eval::markdown(&final_evals);
+    }
     for (name, text) in [
-        ("tables.md", stats::tables_md(&rows, &scores, &cost, &rec_rows)),
+        ("tables.md", tables),
         ("returns.csv", stats::returns_csv(&rows)),
         ("scores.csv", stats::scores_csv(&scores)),
         ("returns_at_budgets.csv", stats::budgets_csv(&rows)),
         ("cost.csv", stats::cost_csv(&cost)),
+        ("final_eval.csv", final_eval::csv(&final_evals)),
     ] {
         let p = opts.out.join(name);
         std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
@@ -308,6 +316,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
         warnings: &warnings,
         returns: &rows,
         scores: &scores,
+        final_evals: &final_evals,
         cost: &cost,
         sections,
         tables: vec![
@@ -316,6 +325,7 @@ pub fn report(inputs: &[String], opts: &Options) -> Result<Summary> {
             ("returns_at_budgets.csv", "returns_at_budgets.csv"),
             ("scores.csv", "scores.csv"),
             ("cost.csv", "cost.csv"),
+            ("final_eval.csv", "final_eval.csv"),
         ],
     };
     let index = opts.out.join("index.html");

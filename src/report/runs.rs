@@ -37,6 +37,8 @@ pub struct Run {
     pub msgs: Vec<Message>,
     /// Evaluation recordings (`*.mcap` other than `metrics.mcap`) in the run directory.
     pub recordings: Vec<PathBuf>,
+    /// `final-eval.json` (`eval --save`), where the run directory has one.
+    pub final_eval: Option<PathBuf>,
 }
 
 impl Run {
@@ -200,6 +202,7 @@ pub fn load_run(dir: &Path) -> Result<Run> {
         })
         .unwrap_or_default();
     recordings.sort();
+    let final_eval = Some(dir.join(crate::train::eval::SAVED_EVAL_FILE)).filter(|p| p.is_file());
     Ok(Run {
         dir: dir.to_path_buf(),
         algo,
@@ -211,6 +214,7 @@ pub fn load_run(dir: &Path) -> Result<Run> {
         complete,
         msgs,
         recordings,
+        final_eval,
     })
 }
 

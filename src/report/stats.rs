@@ -54,7 +54,7 @@ pub struct OverSeeds {
     pub max: f64,
 }
 
-fn over_seeds(v: &[f64]) -> Option<OverSeeds> {
+pub(super) fn over_seeds(v: &[f64]) -> Option<OverSeeds> {
     (!v.is_empty()).then(|| {
         let (mean, min, max, _) = summarize(v);
         OverSeeds { n: v.len(), mean, min, max }
@@ -317,7 +317,7 @@ pub fn score_row(g: &Group, reference: &Group, random: f64) -> ScoreRow {
 // Formatting. CSV numbers are Rust's shortest round-trip form (the values in the MCAP files,
 // exactly); Markdown rounds for reading.
 
-fn csv_field(s: &str) -> String {
+pub(super) fn csv_field(s: &str) -> String {
     if s.contains([',', '"', '\n']) {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
@@ -325,11 +325,11 @@ fn csv_field(s: &str) -> String {
     }
 }
 
-fn csv_num(v: Option<f64>) -> String {
+pub(super) fn csv_num(v: Option<f64>) -> String {
     v.map(|v| v.to_string()).unwrap_or_default()
 }
 
-fn md(s: &str) -> String {
+pub(super) fn md(s: &str) -> String {
     s.replace('|', "\\|")
 }
 
@@ -616,6 +616,7 @@ mod tests {
             complete: true,
             msgs,
             recordings: vec![],
+            final_eval: None,
         }
     }
 

@@ -278,12 +278,7 @@ pub fn task_file(sweep: &Path, id: usize, ext: &str) -> PathBuf {
     sweep.join("tasks").join(format!("task-{id}.{ext}"))
 }
 
-/// Write a file through a temporary name and a rename, so readers never see half of it.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
-}
+pub(crate) use crate::store::write_atomic;
 
 /// Seconds since the Unix epoch.
 pub(crate) fn now_unix() -> u64 {

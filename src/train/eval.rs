@@ -22,6 +22,8 @@ use crate::algo::{Acting, Agent};
 use crate::backend::Backend;
 
 pub struct EvalSummary {
+    /// The step of the checkpoint that was evaluated.
+    pub checkpoint_step: u64,
     pub returns: Vec<f64>,
     pub lengths: Vec<usize>,
     pub successes: Option<usize>,
@@ -35,6 +37,94 @@ impl EvalSummary {
     /// Successes and episodes per case, in case order (empty without cases or successes).
     pub fn success_by_case(&self) -> Vec<(i64, usize, usize)> {
         success_by_case(self.cases.iter().copied().zip(self.success.iter().copied()))
+    }
+
+    /// This evaluation of the run in `run_dir` on `be` with seed stream `eval_seed`, as
+    /// `eval --save` keeps it.
+    pub fn to_saved<B: Backend>(&self, be: &B, run_dir: &Path, eval_seed: u64) -> Result<SavedEval> {
+        let cfg = Config::of_run(run_dir)?;
+        Ok(SavedEval {
+            env: cfg.env,
+            algo: cfg.algo,
+            run_seed: cfg.seed,
+            checkpoint_step: self.checkpoint_step,
+            eval_seed,
+            device: be.describe(),
+            rocp_gpu: format!("{} ({})", env!("CARGO_PKG_VERSION"), env!("ROCP_GIT_REV")),
+            returns: self.returns.clone(),
+            lengths: self.lengths.clone(),
+            success: self.success.clone(),
+            cases: self.cases.clone(),
+        })
+    }
+}
+
+/// Where `eval --save` keeps its episodes: in the run directory, beside `metrics.mcap`, so that
+/// `report` and `scripts/collect-results.sh` find it.
+pub const SAVED_EVAL_FILE: &str = "final-eval.json";
+
+/// An evaluation of a run's newest checkpoint as `eval --save` writes it (`final-eval.json`):
+/// every episode's return, length and success, and what produced them. Many more episodes than
+/// the 5-10 of a training evaluation give the final actor's return without their noise.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SavedEval {
+    pub env: String,
+    pub algo: String,
+    /// The training seed of the run (its `seed` key).
+    pub run_seed: u64,
+    pub checkpoint_step: u64,
+    /// `eval --seed`: the evaluation's seed stream (apart from every training evaluation's).
+    pub eval_seed: u64,
+    /// The backend that ran the actor.
+    pub device: String,
+    /// Version and git revision of the binary that evaluated.
+    pub rocp_gpu: String,
+    pub returns: Vec<f64>,
+    pub lengths: Vec<usize>,
+    /// Per episode; `None` for envs without a success signal.
+    pub success: Vec<Option<bool>>,
+    /// Per episode; `None` for envs without cases (all but push-r-bump).
+    pub cases: Vec<Option<i64>>,
+}
+
+impl SavedEval {
+    pub fn mean_return(&self) -> f64 {
+        self.returns.iter().sum::<f64>() / self.returns.len().max(1) as f64
+    }
+
+    /// Successful episodes, for envs with a success signal.
+    pub fn successes(&self) -> Option<usize> {
+        self.success.iter().any(|s| s.is_some()).then(|| self.success.iter().filter(|s| **s == Some(true)).count())
+    }
+
+    pub fn success_by_case(&self) -> Vec<(i64, usize, usize)> {
+        success_by_case(self.cases.iter().copied().zip(self.success.iter().copied()))
+    }
+
+    /// Write it to `run_dir/final-eval.json`, replacing an earlier one whole.
+    pub fn save(&self, run_dir: &Path) -> Result<std::path::PathBuf> {
+        let path = run_dir.join(SAVED_EVAL_FILE);
+        crate::store::write_atomic(&path, serde_json::to_string(self)?.as_bytes())?;
+        Ok(path)
+    }
+
+    /// Read `path` (a `final-eval.json`); a file that is not one, or whose lists disagree in
+    /// length, is an error naming it.
+    pub fn read(path: &Path) -> Result<SavedEval> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow!("reading {}: {e}", path.display()))?;
+        let s: SavedEval =
+            serde_json::from_str(&text).map_err(|e| anyhow!("{}: not an `eval --save` file ({e})", path.display()))?;
+        let n = s.returns.len();
+        anyhow::ensure!(
+            n > 0 && s.lengths.len() == n && s.success.len() == n && s.cases.len() == n,
+            "{}: {} returns, {} lengths, {} success flags and {} cases: one of each per episode expected",
+            path.display(),
+            n,
+            s.lengths.len(),
+            s.success.len(),
+            s.cases.len()
+        );
+        Ok(s)
     }
 }
 
@@ -158,5 +248,5 @@ pub fn eval_checkpoint<B: Backend>(
         w.finish()?;
     }
     let successes = success.iter().any(|s| s.is_some()).then(|| success.iter().filter(|s| **s == Some(true)).count());
-    Ok(EvalSummary { returns, lengths, successes, success, cases })
+    Ok(EvalSummary { checkpoint_step: step, returns, lengths, successes, success, cases })
 }
