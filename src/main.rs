@@ -385,6 +385,21 @@ fn report(cfg: &rocp_gpu::train::Config, outcomes: &[rocp_gpu::train::Outcome]) 
                         r.wall_s,
                     );
                 }
+                if let Some(e) = &o.final_eval {
+                    let (min, max) =
+                        e.returns.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+                    let ok = e.successes().map(|k| format!(", success rate {:.2}", k as f64 / e.returns.len() as f64));
+                    println!(
+                        "{} on {} seed {}: the final actor over {} episodes: mean return {:.2} (min {min:.2}, max {max:.2}){}; in {dir}/{}",
+                        cfg.algo,
+                        cfg.env,
+                        o.seed,
+                        e.returns.len(),
+                        e.mean_return(),
+                        ok.unwrap_or_default(),
+                        rocp_gpu::train::eval::SAVED_EVAL_FILE
+                    );
+                }
             }
         }
     }

@@ -149,3 +149,35 @@ fn eval_reports_push_r_bump_cases_and_successes() {
     assert!(e.contains("12 returns, 11 lengths"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn train_saves_the_final_actors_evaluation() {
+    let root = std::env::temp_dir().join(format!("rocp-final-eval-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let sets = |n: usize| -> Vec<String> {
+        ["steps=300", "warmup_steps=100", "eval_every=100", "eval_episodes=1", "mlp_hidden=[8,8]"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain([format!("final_eval_episodes={n}")])
+            .collect()
+    };
+    let be = CpuBackend::<f32>::new();
+    // two seeds batched: each seed's folder gets the evaluation `eval --save` would write
+    let cfg = Config::resolve(Some("sac"), Some("pendulum"), None, &sets(7)).unwrap();
+    let dirs: Vec<std::path::PathBuf> = (0..2).map(|s| root.join(format!("seed-{s}"))).collect();
+    let out = rocp_gpu::train::train_seeds(&be, &cfg, &[0, 1], Some(dirs.clone()), Progress::Quiet).unwrap();
+    for (o, d) in out.iter().zip(&dirs) {
+        let saved = SavedEval::read(&d.join(SAVED_EVAL_FILE)).unwrap();
+        assert_eq!(o.final_eval.as_ref(), Some(&saved));
+        assert_eq!((saved.run_seed, saved.checkpoint_step, saved.returns.len()), (o.seed, 300, 7));
+        assert_eq!(saved, eval_checkpoint(&be, d, 7, 0, None).unwrap().to_saved(&be, d, 0).unwrap());
+        assert!(saved.returns.iter().all(|r| r.is_finite() && *r < 0.0) && saved.successes().is_none());
+    }
+    assert_ne!(out[0].final_eval.as_ref().unwrap().returns, out[1].final_eval.as_ref().unwrap().returns);
+    // none with final_eval_episodes = 0
+    let cfg = Config::resolve(Some("sac"), Some("pendulum"), None, &sets(0)).unwrap();
+    let d = root.join("none");
+    let o = train(&be, &cfg, Some(&d), Progress::Quiet).unwrap();
+    assert!(o.final_eval.is_none() && !d.join(SAVED_EVAL_FILE).exists());
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -1,12 +1,14 @@
 //! Checkpoints: a run killed (SIGKILL) in the middle of an episode and resumed produces the
-//! same metrics, step for step, as an uninterrupted run with the same seed (CPU backend); a
-//! corrupt checkpoint is detected and the previous good one is used; a run being trained is
-//! locked against a second process, and `rocp-gpu status` follows it from running to done.
+//! same metrics, step for step, and the same final actor as an uninterrupted run with the same
+//! seed (CPU backend); a corrupt checkpoint is detected and the previous good one is used; a run
+//! being trained is locked against a second process, and `rocp-gpu status` follows it from
+//! running to done.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use rocp_gpu::metrics;
+use rocp_gpu::train::eval::{SavedEval, SAVED_EVAL_FILE};
 
 mod common;
 
@@ -79,6 +81,11 @@ fn kill_mid_episode_and_resume(algo: &str, env: &str) {
     for (i, (x, y)) in ca.iter().zip(&cb).enumerate() {
         assert_eq!(x, y, "{algo}: message {i} differs after resume");
     }
+    // and so does the final actor: the same 100 episodes of final-eval.json
+    let saved = |d: &Path| SavedEval::read(&d.join(SAVED_EVAL_FILE)).unwrap();
+    let (ea, eb) = (saved(&a), saved(&b));
+    assert_eq!((ea.returns.len(), ea.checkpoint_step), (100, 1200));
+    assert_eq!((ea.returns, ea.lengths), (eb.returns, eb.lengths), "{algo}: the final actors differ after resume");
     for d in [a, b] {
         let _ = std::fs::remove_dir_all(d);
     }
@@ -163,12 +170,14 @@ fn a_run_being_trained_is_locked_and_status_follows_it() {
     let table = Command::new(BIN).arg("status").arg(&d).output().unwrap();
     let table = String::from_utf8_lossy(&table.stdout);
     assert!(table.contains("1 run: 1 stopped") && table.contains("train --resume"), "{table}");
+    assert!(!d.join(SAVED_EVAL_FILE).exists(), "a stopped run has no final evaluation");
     let out = Command::new(BIN).args(["train", "--resume"]).arg(&d).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     // its metrics hold everything up to the checkpoint: nothing to warn about
     assert!(out.status.success() && !err.contains("warning"), "{err}");
     let st = status_of(&d);
     assert_eq!((st["state"].as_str(), st["step"].as_u64()), (Some("done"), Some(1200)), "{st}");
+    assert_eq!(SavedEval::read(&d.join(SAVED_EVAL_FILE)).unwrap().checkpoint_step, 1200);
     let _ = std::fs::remove_dir_all(&d);
 }
 

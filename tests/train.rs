@@ -5,7 +5,7 @@
 mod common;
 
 use rocp_gpu::backend::cpu::CpuBackend;
-use rocp_gpu::train::{eval::eval_checkpoint, train, Config, Progress};
+use rocp_gpu::train::{train, Config, Progress};
 
 fn cfg(algo: &str, env: &str, sets: &[&str]) -> Config {
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
@@ -125,7 +125,8 @@ fn rsac_with_a_small_lstm_learns_reacher_pomdp() {
     // -11.1 over its first three evaluations (mean of 12 seeds). Training-time evaluations (5 episodes)
     // are too noisy to judge one seed by: at 15k steps the mean of the last three was below
     // -9.0 for 3 seeds of 12, and at 30k for 2 (RESULTS.md). So the test trains 30k steps and
-    // evaluates the final actor on 50 episodes. Measured with exactly this config (LSTM 1x32,
+    // evaluates the final actor on 50 episodes (`final_eval_episodes`, the same episodes as
+    // `eval::eval_checkpoint(dir, 50, 0)`). Measured with exactly this config (LSTM 1x32,
     // MLPs 64x64, CPU backend, code of 2026-12-24, seeds 0-11; results/ci/reacher-pomdp/rsac):
     // -7.31 to -8.71, mean -8.02, standard deviation 0.42 over the seeds. The bar, -9.3, is 3
     // standard deviations below that mean and 1.8 above the untrained actor.
@@ -134,13 +135,22 @@ fn rsac_with_a_small_lstm_learns_reacher_pomdp() {
     let c = cfg(
         "rsac",
         "reacher-pomdp",
-        &["steps=30000", "mlp_hidden=[64,64]", "rnn_hidden=32", "rnn_layers=1", "warmup_steps=1000", "eval_episodes=5"],
+        &[
+            "steps=30000",
+            "mlp_hidden=[64,64]",
+            "rnn_hidden=32",
+            "rnn_layers=1",
+            "warmup_steps=1000",
+            "eval_episodes=5",
+            "final_eval_episodes=50",
+        ],
     );
     let be = CpuBackend::<f32>::new();
-    train(&be, &c, Some(&dir), Progress::Quiet).unwrap();
-    let r = eval_checkpoint(&be, &dir, 50, 0, None).unwrap();
-    let mean = r.returns.iter().sum::<f64>() / r.returns.len() as f64;
+    let o = train(&be, &c, Some(&dir), Progress::Quiet).unwrap();
+    let r = o.final_eval.expect("the final evaluation");
     let _ = std::fs::remove_dir_all(&dir);
+    let mean = r.mean_return();
+    assert_eq!(r.returns.len(), 50);
     assert!(
         mean >= -9.3,
         "RSAC on reacher-pomdp: the final actor's mean return over 50 episodes is {mean} (doing nothing: about -10)"

@@ -16,8 +16,18 @@ use crate::train::Config;
 /// Config keys that do not change what is trained: runs differing only in these are seeds of one
 /// experiment (a killed run, a shorter budget, another device or seeds batched otherwise, which
 /// trains the same bit for bit, still belongs to it).
-const RUN_KEYS: &[&str] =
-    &["algo", "env", "seed", "steps", "device", "eval_every", "eval_episodes", "checkpoint_every", "seed_layout"];
+const RUN_KEYS: &[&str] = &[
+    "algo",
+    "env",
+    "seed",
+    "steps",
+    "device",
+    "eval_every",
+    "eval_episodes",
+    "checkpoint_every",
+    "seed_layout",
+    "final_eval_episodes",
+];
 
 /// One run directory, read.
 #[derive(Clone, Debug)]

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{format_seeds, format_utc, hostname, now_unix, signals, task_file, write_atomic, Plan, Task, EXIT_STOPPED};
 use crate::train::checkpoint;
+use crate::train::eval::SAVED_EVAL_FILE;
 
 /// Seconds between heartbeats (rewrites of `tasks/task-N.json`) while a task runs.
 const HEARTBEAT_S: u64 = 30;
@@ -231,7 +232,7 @@ fn clear_partial(dir: &Path) -> Result<bool> {
         bail!("{} is being trained by another process ({who}) outside this sweep", dir.display());
     }
     let mut removed = false;
-    for name in ["metrics.mcap", "metrics.mcap.tmp", "checkpoints", "config.toml", "batch.json"] {
+    for name in ["metrics.mcap", "metrics.mcap.tmp", "checkpoints", "config.toml", "batch.json", SAVED_EVAL_FILE] {
         let p = dir.join(name);
         if p.is_dir() {
             std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;

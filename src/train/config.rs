@@ -42,6 +42,10 @@ pub struct Config {
     pub eval_episodes: usize,
     /// steps between checkpoints (at that step, anywhere in an episode; always one at the end)
     pub checkpoint_every: u64,
+    /// episodes of the final actor's evaluation when the run reaches `steps` (`final-eval.json`,
+    /// as `eval --save` writes it); 0: none
+    #[serde(default = "default_final_eval_episodes")]
+    pub final_eval_episodes: usize,
     // agent
     pub cell: CellName,
     pub rnn_layers: usize,
@@ -60,6 +64,12 @@ pub struct Config {
     pub grad_clip: Option<f64>,
     pub prev_action: bool,
     pub masked_alpha_loss: bool,
+}
+
+/// The final evaluation's episodes (not the paper's: a steadier number for its final actors than
+/// the last training evaluation's 10 episodes).
+fn default_final_eval_episodes() -> usize {
+    100
 }
 
 /// The paper's step budget of a domain (spec §0).
@@ -95,6 +105,7 @@ impl Config {
             eval_every: 1_000,
             eval_episodes: 10,
             checkpoint_every: 10_000,
+            final_eval_episodes: default_final_eval_episodes(),
             cell: a.cell,
             rnn_layers: a.rnn_layers,
             rnn_hidden: a.rnn_hidden,
@@ -362,6 +373,7 @@ fn expected(key: &str) -> &'static str {
         "steps" | "batch_size" | "buffer_capacity" | "eval_every" | "eval_episodes" | "rnn_layers" | "rnn_hidden"
         | "policy_delay" => "a positive integer",
         "seed" | "warmup_steps" | "checkpoint_every" => "an integer >= 0",
+        "final_eval_episodes" => "an integer >= 0 (0: no final evaluation)",
         "device" => "one of \"auto\", \"gpu\", \"cpu\", \"software\"",
         "acting_device" => "one of \"auto\", \"train\", \"cpu\"",
         "seed_layout" => "one of \"auto\", \"batched\", \"per-seed\"",

@@ -242,6 +242,8 @@ pub struct Outcome {
     pub records: Vec<Record>,
     pub out_dir: Option<PathBuf>,
     pub status: SeedStatus,
+    /// The final actor's evaluation (`final_eval_episodes`), kept in the run's `final-eval.json`.
+    pub final_eval: Option<eval::SavedEval>,
 }
 
 /// Set by SIGINT/SIGTERM (see `main.rs`): the loop finishes the current step, checkpoints every
@@ -737,6 +739,7 @@ fn resume_group<B: Backend>(be: &B, dirs: &[PathBuf], progress: Progress) -> Res
                 records: vec![],
                 out_dir: Some(d.clone()),
                 status: SeedStatus::Diverged(why.trim().to_string(), None),
+                final_eval: None,
             });
             continue;
         }
@@ -939,11 +942,28 @@ fn run<B: Backend>(
         if let Some(m) = r.metrics.take() {
             m.finish()?;
         }
+        // the final actor over many episodes, from the final checkpoint, as `eval --save` does it
+        let final_eval = match (&r.dir, &r.status) {
+            (Some(dir), SeedStatus::Finished) if r.cfg.final_eval_episodes > 0 => {
+                if !matches!(progress, Progress::Quiet) {
+                    eprintln!(
+                        "seed {}: evaluating the final actor on {} episodes",
+                        r.cfg.seed, r.cfg.final_eval_episodes
+                    );
+                }
+                let e = eval::eval_checkpoint(be, dir, r.cfg.final_eval_episodes, 0, None)?;
+                let saved = e.to_saved(be, dir, 0)?;
+                saved.save(dir)?;
+                Some(saved)
+            }
+            _ => None,
+        };
         out.push(Outcome {
             seed: r.cfg.seed,
             records: std::mem::take(&mut r.records),
             out_dir: r.dir.clone(),
             status: r.status.clone(),
+            final_eval,
         });
     }
     Ok(out)
