@@ -177,7 +177,11 @@ fn a_run_being_trained_is_locked_and_status_follows_it() {
     assert!(out.status.success() && !err.contains("warning"), "{err}");
     let st = status_of(&d);
     assert_eq!((st["state"].as_str(), st["step"].as_u64()), (Some("done"), Some(1200)), "{st}");
-    assert_eq!(SavedEval::read(&d.join(SAVED_EVAL_FILE)).unwrap().checkpoint_step, 1200);
+    let saved = SavedEval::read(&d.join(SAVED_EVAL_FILE)).unwrap();
+    assert_eq!(saved.checkpoint_step, 1200);
+    // status shows it
+    assert_eq!(st["final_eval_episodes"], 100, "{st}");
+    assert_eq!(st["final_eval_return"].as_f64(), Some(saved.mean_return()), "{st}");
     let _ = std::fs::remove_dir_all(&d);
 }
 

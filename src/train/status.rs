@@ -1,7 +1,7 @@
 //! `rocp-gpu status DIR...`: where every run below DIR stands. Running (a process holds its
 //! `run.lock`), done, stopped (resumable from a valid checkpoint), diverged or without a
-//! checkpoint; the step it reached, its last and best evaluation, its speed and, while it runs,
-//! the time left at that speed.
+//! checkpoint; the step it reached, its last and best evaluation (and its final actor's, from
+//! `final-eval.json`), its speed and, while it runs, the time left at that speed.
 
 use std::path::{Path, PathBuf};
 
@@ -31,6 +31,9 @@ pub struct RunStatus {
     pub last_eval_step: Option<u64>,
     pub last_eval_return: Option<f64>,
     pub best_eval_return: Option<f64>,
+    /// The final actor's mean return and episodes (`final-eval.json`), where the run has one.
+    pub final_eval_return: Option<f64>,
+    pub final_eval_episodes: Option<usize>,
     /// Environment steps per second over the last logging window, and the time left at that
     /// speed (running runs only).
     pub env_steps_per_s: Option<f64>,
@@ -91,6 +94,7 @@ fn of_run(dir: &Path, run: &crate::report::runs::Run) -> RunStatus {
             Err(_) => ("no checkpoint", None, Some("stopped before its first checkpoint: start it over".into())),
         }
     };
+    let final_eval = run.final_eval.as_deref().and_then(|p| super::eval::SavedEval::read(p).ok());
     let eta_s = match (state.starts_with("running"), speed, run.budget) {
         (true, Some(v), Some(b)) => Some(b.saturating_sub(step) as f64 / v),
         _ => None,
@@ -107,6 +111,8 @@ fn of_run(dir: &Path, run: &crate::report::runs::Run) -> RunStatus {
         last_eval_step: last_eval.map(|e| e.0),
         last_eval_return: last_eval.map(|e| e.1),
         best_eval_return: best,
+        final_eval_return: final_eval.as_ref().map(|e| e.mean_return()),
+        final_eval_episodes: final_eval.as_ref().map(|e| e.returns.len()),
         env_steps_per_s: speed,
         eta_s,
         wall_s: run.last_wall_s(),
@@ -167,6 +173,9 @@ pub fn table(runs: &[RunStatus]) -> String {
         }
         if let Some(n) = &r.note {
             note.push(n.clone());
+        }
+        if let (Some(v), Some(n)) = (r.final_eval_return, r.final_eval_episodes) {
+            note.push(format!("final actor {v:.2} over {n} episodes"));
         }
         if let Some(a) = r.updated_s_ago.filter(|_| r.state != "done") {
             note.push(format!("written {} ago", format_duration(a as f64)));
