@@ -5,10 +5,8 @@
 //! seed's last one can sit far from what its actor does on average; this table is the number to
 //! quote for the final actor, beside the last training evaluation it replaces.
 
-use std::fmt::Write;
-
 use super::runs::{Group, Run};
-use super::stats::{csv_field, csv_num, fmt_num, fmt_over, md, over_seeds, summarize};
+use super::stats::{csv_field, csv_num, fmt_num, fmt_over, md_table, over_seeds, summarize};
 use crate::train::eval::SavedEval;
 
 /// One seed's saved evaluation, with what its training records say.
@@ -31,6 +29,8 @@ pub struct FinalEvalRow {
     pub variant: String,
     pub seeds: Vec<SeedEval>,
 }
+
+pub const TITLE: &str = "The final actor over many episodes";
 
 pub const COLUMNS: [&str; 9] = [
     "env",
@@ -153,14 +153,7 @@ impl FinalEvalRow {
 }
 
 pub fn markdown(rows: &[FinalEvalRow]) -> String {
-    let mut s = format!("\n# The final actor over many episodes\n\n{}\n\n| {} |\n|", intro(), COLUMNS.join(" | "));
-    s += &"---|".repeat(COLUMNS.len());
-    s += "\n";
-    for r in rows {
-        let cells: Vec<String> = r.cells().iter().map(|c| md(c)).collect();
-        let _ = writeln!(s, "| {} |", cells.join(" | "));
-    }
-    s
+    md_table(TITLE, intro(), &COLUMNS, rows.iter().map(|r| r.cells().to_vec()))
 }
 
 /// One line per seed: the episodes' statistics and where they came from.

@@ -121,7 +121,7 @@ pub fn render(p: &Page) -> String {
     }
     if !p.final_evals.is_empty() {
         let cells = p.final_evals.iter().map(|r| r.cells().to_vec());
-        s += &table("The final actor over many episodes", final_eval::intro(), &final_eval::COLUMNS, cells);
+        s += &table(final_eval::TITLE, final_eval::intro(), &final_eval::COLUMNS, cells);
     }
     s += "<table>\n<tr><th>env</th><th>algorithm</th><th>ms per update</th><th>s per 1000 steps</th><th>device</th></tr>\n";
     for c in p.cost {

@@ -581,11 +581,16 @@ pub fn tables_md(rows: &[ReturnRow], scores: &[ScoreRow], cost: &[CostRow], reco
 
 /// The scores' table, one row per experiment and the seeds side by side.
 fn scores_md(rows: &[ScoreRow]) -> String {
-    let mut s = format!("\n# Against full-state SAC\n\n{}\n\n| {} |\n|", scores_intro(), SCORE_COLUMNS.join(" | "));
-    s += &"---|".repeat(SCORE_COLUMNS.len());
+    md_table("Against full-state SAC", &scores_intro(), &SCORE_COLUMNS, rows.iter().map(|r| r.cells().to_vec()))
+}
+
+/// A Markdown section: a `#` title, a paragraph, and a table of `rows` under `columns`.
+pub(super) fn md_table(title: &str, intro: &str, columns: &[&str], rows: impl Iterator<Item = Vec<String>>) -> String {
+    let mut s = format!("\n# {title}\n\n{intro}\n\n| {} |\n|", columns.join(" | "));
+    s += &"---|".repeat(columns.len());
     s += "\n";
     for r in rows {
-        let cells: Vec<String> = r.cells().iter().map(|c| md(c)).collect();
+        let cells: Vec<String> = r.iter().map(|c| md(c)).collect();
         let _ = writeln!(s, "| {} |", cells.join(" | "));
     }
     s
