@@ -490,7 +490,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
             };
             let rec = record.as_deref();
-            fn run<B: rocp_gpu::backend::Backend>(
+            fn eval_and_show<B: rocp_gpu::backend::Backend>(
                 be: &B,
                 dir: &std::path::Path,
                 episodes: usize,
@@ -509,8 +509,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             on_device(
                 &device,
-                |be| run(be, &checkpoint, episodes, seed, rec, save, f),
-                |be| run(be, &checkpoint, episodes, seed, rec, save, f),
+                |be| eval_and_show(be, &checkpoint, episodes, seed, rec, save, f),
+                |be| eval_and_show(be, &checkpoint, episodes, seed, rec, save, f),
             )?;
             if let Some(r) = rec {
                 println!("recorded to {}", r.display());

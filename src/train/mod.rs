@@ -951,10 +951,20 @@ fn run<B: Backend>(
                         r.cfg.seed, r.cfg.final_eval_episodes
                     );
                 }
-                let e = eval::eval_checkpoint(be, dir, r.cfg.final_eval_episodes, 0, None)?;
-                let saved = e.to_saved(be, dir, 0)?;
-                saved.save(dir)?;
-                Some(saved)
+                let n = r.cfg.final_eval_episodes;
+                let saved = eval::eval_checkpoint(be, dir, n, 0, None)
+                    .and_then(|e| e.to_saved(be, dir, 0))
+                    .and_then(|s| s.save(dir).map(|_| s));
+                // the run itself is complete: a failed evaluation is a warning, and can be redone
+                saved
+                    .map_err(|e| {
+                        eprintln!(
+                            "warning: seed {}: the final evaluation failed: {e:#}; retry it with `rocp-gpu eval --checkpoint {} --episodes {n} --save`",
+                            r.cfg.seed,
+                            dir.display()
+                        )
+                    })
+                    .ok()
             }
             _ => None,
         };
