@@ -75,7 +75,8 @@ pub struct SavedEval {
     pub checkpoint_step: u64,
     /// `eval --seed`: the evaluation's seed stream (apart from every training evaluation's).
     pub eval_seed: u64,
-    /// The backend that ran the actor.
+    /// The backend the evaluation ran on (the actor's steps run where the run's `acting_device`
+    /// puts them: the CPU backend by default when that is a GPU).
     pub device: String,
     /// Version and git revision of the binary that evaluated.
     pub rocp_gpu: String,
