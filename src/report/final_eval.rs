@@ -7,7 +7,7 @@
 
 use super::runs::{Group, Run};
 use super::stats::{csv_field, csv_num, fmt_num, fmt_over, md_table, over_seeds, summarize};
-use crate::train::eval::SavedEval;
+use crate::train::eval::{success_by_case, SavedEval};
 
 /// One seed's saved evaluation, with what its training records say.
 #[derive(Clone, Debug)]
@@ -125,15 +125,11 @@ impl FinalEvalRow {
             None => "–".to_string(),
             Some(k) => {
                 let n: usize = self.seeds.iter().map(|s| s.eval.returns.len()).sum();
-                let mut by_case = std::collections::BTreeMap::<i64, (usize, usize)>::new();
-                for s in &self.seeds {
-                    for (c, k, n) in s.eval.success_by_case() {
-                        let e = by_case.entry(c).or_default();
-                        e.0 += k;
-                        e.1 += n;
-                    }
-                }
-                let cases: Vec<String> = by_case.iter().map(|(c, (k, n))| format!("{c}: {k}/{n}")).collect();
+                // every seed's episodes together
+                let episodes =
+                    self.seeds.iter().flat_map(|s| s.eval.cases.iter().copied().zip(s.eval.success.iter().copied()));
+                let cases: Vec<String> =
+                    success_by_case(episodes).iter().map(|(c, k, n)| format!("{c}: {k}/{n}")).collect();
                 let cases = if cases.is_empty() { String::new() } else { format!(" ({})", cases.join(", ")) };
                 format!("{:.2}{cases}", k.iter().sum::<usize>() as f64 / n.max(1) as f64)
             }
